@@ -1,0 +1,83 @@
+"""Energy accounting shared by every environment in this package.
+
+The paper's energy per control step is ``e = sum_m w_m |tau_m|`` over the
+actuators, with ``tau_m`` the actuator's own output force read from MuJoCo's
+``data.actuator_force`` (actuator space, i.e. before the transmission's gear).
+The option ``mech_power`` is ``sum_m w_m |tau_m * v_m|`` with ``v_m`` MuJoCo's
+``data.actuator_velocity`` (actuator space as well), so ``tau_m * v_m`` is the
+mechanical power the actuator delivers to its joint or tendon.
+
+A control step spans several physics substeps and the force can change inside
+it (filtered actuators, PD loops), so both quantities are averaged over the
+substeps of the control step: call :meth:`EnergyMeter.add` once after every
+``mj_step`` (when ``actuator_force`` holds the force that was applied during
+that substep) and :meth:`EnergyMeter.read` once per control step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+ENERGY_MODES = ("abs_torque", "mech_power")
+
+
+class EnergyError(ValueError):
+    """Bad energy configuration (unknown mode, weight vector of the wrong size)."""
+
+
+def check_energy_mode(mode: str) -> str:
+    if mode not in ENERGY_MODES:
+        raise EnergyError(f"unknown energy mode {mode!r}; valid choices: {', '.join(ENERGY_MODES)}")
+    return mode
+
+
+def check_energy_weights(weights, nu: int) -> np.ndarray:
+    """Per-actuator weights (heterogeneous motors); ``None`` means all ones."""
+    if weights is None:
+        return np.ones(nu, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.shape != (nu,):
+        raise EnergyError(f"energy_weights has {w.size} entries but the model has {nu} actuators; pass {nu} weights or None")
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise EnergyError("energy_weights must be finite and non-negative")
+    return w
+
+
+class EnergyMeter:
+    """Averages ``sum w|f|`` and ``sum w|f v|`` over the substeps of one control step."""
+
+    def __init__(self, nu: int, mode: str = "abs_torque", weights=None):
+        self.mode = check_energy_mode(mode)
+        self.weights = check_energy_weights(weights, nu)
+        self._uniform = bool(np.all(self.weights == 1.0))
+        self.reset()
+
+    def reset(self) -> None:
+        self._abs = 0.0
+        self._mech = 0.0
+        self._n = 0
+
+    def add(self, force: np.ndarray, velocity: np.ndarray) -> None:
+        """Accumulate one substep: ``force`` and ``velocity`` in actuator space, shape (nu,)."""
+        if self._uniform:
+            self._abs += float(np.abs(force).sum())
+            self._mech += float(np.abs(force * velocity).sum())
+        else:
+            self._abs += float(np.abs(force) @ self.weights)
+            self._mech += float(np.abs(force * velocity) @ self.weights)
+        self._n += 1
+
+    def add_data(self, data) -> None:
+        """Accumulate from a ``mujoco.MjData`` right after ``mj_step``."""
+        self.add(data.actuator_force, data.actuator_velocity)
+
+    def read(self) -> dict:
+        """Per-control-step averages, then reset for the next control step."""
+        n = max(self._n, 1)
+        abs_t, mech = self._abs / n, self._mech / n
+        self.reset()
+        return {
+            "energy": abs_t if self.mode == "abs_torque" else mech,
+            "energy_abs_torque": abs_t,
+            "energy_mech_power": mech,
+        }
