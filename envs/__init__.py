@@ -27,6 +27,7 @@ from envs.energy import ENERGY_MODES, EnergyError, EnergyMeter, check_energy_mod
 from envs.wrappers import RecordEpisodeStatistics
 
 __all__ = [
+    "DMC_ENVS",
     "ENERGY_MODES",
     "PAPER_TASKS",
     "EnvError",

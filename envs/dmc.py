@@ -90,7 +90,7 @@ class DMCEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         obs = self._task.get_observation(self._physics)
-        return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in obs.values()])
+        return np.concatenate([np.ravel(v) for v in obs.values()]).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is None and self._seed is not None:
@@ -98,13 +98,17 @@ class DMCEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._task._random = np.random.RandomState(int(self.np_random.integers(2**31 - 1)))
-        ts = self._env.reset()
+        self._env.reset()
+        # dm_control leaves some velocity-stage fields (actuator_velocity) stale after a reset;
+        # recompute every derived quantity from the state so the first substep's power is right.
+        mujoco.mj_forward(self._model, self._data)
         self._steps = 0
         self.meter.reset()
         return self._obs(), {}
 
     def step(self, action):
-        ctrl = self._act_mid + self._act_scale * np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        a = np.minimum(np.maximum(np.asarray(action, dtype=np.float64), -1.0), 1.0)
+        ctrl = self._act_mid + self._act_scale * a
         physics, model, data, meter = self._physics, self._model, self._data, self.meter
         self._task.before_step(ctrl, physics)
         # Same call sequence as dm_control's legacy Physics.step(n), one substep at a time.

@@ -44,38 +44,52 @@ def check_energy_weights(weights, nu: int) -> np.ndarray:
 
 
 class EnergyMeter:
-    """Averages ``sum w|f|`` and ``sum w|f v|`` over the substeps of one control step."""
+    """Averages ``sum w|f|`` and ``sum w|f v|`` over the substeps of one control step.
 
-    def __init__(self, nu: int, mode: str = "abs_torque", weights=None):
+    ``add`` only copies the two vectors into a small buffer (it runs once per
+    physics substep, the hot path); the reductions happen once per control step
+    in ``read``.
+    """
+
+    def __init__(self, nu: int, mode: str = "abs_torque", weights=None, max_substeps: int = 64):
         self.mode = check_energy_mode(mode)
         self.weights = check_energy_weights(weights, nu)
         self._uniform = bool(np.all(self.weights == 1.0))
-        self.reset()
+        self._f = np.zeros((max_substeps, nu))
+        self._v = np.zeros((max_substeps, nu))
+        self._n = 0
 
     def reset(self) -> None:
-        self._abs = 0.0
-        self._mech = 0.0
         self._n = 0
 
     def add(self, force: np.ndarray, velocity: np.ndarray) -> None:
-        """Accumulate one substep: ``force`` and ``velocity`` in actuator space, shape (nu,)."""
-        if self._uniform:
-            self._abs += float(np.abs(force).sum())
-            self._mech += float(np.abs(force * velocity).sum())
-        else:
-            self._abs += float(np.abs(force) @ self.weights)
-            self._mech += float(np.abs(force * velocity) @ self.weights)
-        self._n += 1
+        """Record one substep: ``force`` and ``velocity`` in actuator space, shape (nu,)."""
+        n = self._n
+        if n == len(self._f):  # more substeps than foreseen: grow the buffers
+            self._f = np.concatenate([self._f, np.zeros_like(self._f)])
+            self._v = np.concatenate([self._v, np.zeros_like(self._v)])
+        self._f[n] = force
+        self._v[n] = velocity
+        self._n = n + 1
 
     def add_data(self, data) -> None:
-        """Accumulate from a ``mujoco.MjData`` right after ``mj_step``."""
+        """Record from a ``mujoco.MjData`` right after ``mj_step``."""
         self.add(data.actuator_force, data.actuator_velocity)
 
     def read(self) -> dict:
-        """Per-control-step averages, then reset for the next control step."""
-        n = max(self._n, 1)
-        abs_t, mech = self._abs / n, self._mech / n
-        self.reset()
+        """Per-control-step averages over the recorded substeps, then reset."""
+        n = self._n
+        if n == 0:
+            abs_t = mech = 0.0
+        else:
+            f, v = self._f[:n], self._v[:n]
+            if self._uniform:
+                abs_t = float(np.abs(f).sum()) / n
+                mech = float(np.abs(f * v).sum()) / n
+            else:
+                abs_t = float(np.abs(f).sum(axis=0) @ self.weights) / n
+                mech = float(np.abs(f * v).sum(axis=0) @ self.weights) / n
+        self._n = 0
         return {
             "energy": abs_t if self.mode == "abs_torque" else mech,
             "energy_abs_torque": abs_t,
