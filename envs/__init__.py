@@ -24,6 +24,7 @@ import importlib
 import gymnasium as gym
 
 from envs.energy import ENERGY_MODES, EnergyError, EnergyMeter, check_energy_mode
+from envs.snapshot import env_state, restore_env
 from envs.wrappers import RecordEpisodeStatistics
 
 __all__ = [
@@ -31,6 +32,8 @@ __all__ = [
     "ENERGY_MODES",
     "PAPER_TASKS",
     "EnvError",
+    "env_state",
+    "restore_env",
     "EnergyMeter",
     "RecordEpisodeStatistics",
     "list_envs",

@@ -136,6 +136,31 @@ class DMCEnv(gym.Env):
         self._env._reset_next_step = terminated or truncated
         return self._obs(), reward, terminated, truncated, info
 
+    # ------------------------------------------------------- checkpointing
+    def get_state(self) -> dict:
+        """Everything needed to continue this episode exactly (see :mod:`envs.snapshot`)."""
+        spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+        buf = np.empty(mujoco.mj_stateSize(self._model, spec))
+        mujoco.mj_getState(self._model, self._data, buf, spec)
+        task_attrs = {k: v for k, v in vars(self._task).items()
+                      if k != "_random" and isinstance(v, (bool, int, float, np.ndarray))}
+        return {
+            "mj_state": buf, "task_random": self._task.random.get_state(), "task_attrs": task_attrs,
+            "np_random": None if self._np_random is None else self._np_random.bit_generator.state,
+            "steps": self._steps, "seed": self._seed, "reset_next": self._env._reset_next_step,
+        }
+
+    def set_state(self, st: dict) -> None:
+        mujoco.mj_setState(self._model, self._data, st["mj_state"], int(mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_step1(self._model, self._data)  # position/velocity stages, as after a step; keeps warm start
+        self._task._random.set_state(st["task_random"])
+        for k, v in st["task_attrs"].items():
+            setattr(self._task, k, v)
+        if st["np_random"] is not None:
+            self.np_random.bit_generator.state = st["np_random"]
+        self._steps, self._seed, self._env._reset_next_step = st["steps"], st["seed"], st["reset_next"]
+        self.meter.reset()
+
     def render(self):
         h, w = self._render_size
         return self._physics.render(height=h, width=w, camera_id=self._camera_id)

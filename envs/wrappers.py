@@ -28,6 +28,13 @@ class RecordEpisodeStatistics(gym.Wrapper):
         self._len = 0
         return obs, info
 
+    def get_stats_state(self) -> dict:
+        return {"ret": self._ret, "len": self._len, "e": self._e, "e_abs": self._e_abs, "e_mech": self._e_mech}
+
+    def set_stats_state(self, st: dict) -> None:
+        self._ret, self._len, self._e, self._e_abs, self._e_mech = (
+            st["ret"], st["len"], st["e"], st["e_abs"], st["e_mech"])
+
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._ret += float(reward)

@@ -215,3 +215,24 @@ def test_list_envs_covers_paper_and_suite():
     for t in envs.PAPER_TASKS:
         assert t in ids
     assert set(f"{d}-{t}" for d, t in suite.ALL_TASKS) <= set(ids)
+
+
+@pytest.mark.parametrize("env_id", ["dog-run", "cheetah-run"])
+def test_snapshot_restores_mid_episode_exactly(env_id):
+    import pickle
+
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (40,) + envs.make_env(env_id).action_space.shape).astype(np.float32)
+    a = envs.make_env(env_id, seed=5)
+    a.reset()
+    for x in acts[:20]:
+        a.step(x)
+    state = pickle.loads(pickle.dumps(envs.env_state(a)))
+    b = envs.restore_env(envs.make_env(env_id, seed=99), state)
+    for x in acts[20:]:
+        oa, ra, _, _, ia = a.step(x)
+        ob, rb, _, _, ib = b.step(x)
+        np.testing.assert_array_equal(oa, ob)
+        assert ra == rb and ia["energy"] == ib["energy"]
+    assert a.get_stats_state() == b.get_stats_state()
+    np.testing.assert_array_equal(a.reset()[0], b.reset()[0])  # RNG streams restored too
