@@ -65,6 +65,17 @@ def test_model_dims_mass_and_options(task):
         assert abs(m.body_mass.sum() - 51.437) < 0.01
 
 
+def test_unitree_numbers_where_humanoidbench_differs():
+    """The two documented departures from HumanoidBench's h1_pos.xml keep Unitree's values."""
+    m = _model()
+    for side in ("left", "right"):
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{side}_hip_pitch")
+        np.testing.assert_array_equal(m.jnt_range[j], [-1.57, 1.57])  # HumanoidBench: (-3.14, 2.53)
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{side}_ankle_link")
+        assert m.body_mass[b] == 0.446  # HumanoidBench: 0.552448
+    assert np.all(m.dof_damping[6:] == 1.0) and np.all(m.dof_armature[6:] == 0.1)
+
+
 def test_sites_and_sensor():
     m = _model()
     def site(name):
