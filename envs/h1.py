@@ -78,7 +78,9 @@ Termination
       and always ``small_control``, whether or not it is in the reward);
     * ``reward_hb``: HumanoidBench's full reward (with ``small_control``) whatever
       the option, to compare returns with HumanoidBench's success bars
-      (:data:`SUCCESS_BARS`).
+      (:data:`SUCCESS_BARS`);
+    * ``physics_unstable`` (only when true): MuJoCo detected a divergence and reset
+      the state; the step then ends the episode (``terminated``) with reward 0.
 
 Everything the reward reads (site positions, torso orientation, COM velocity) is
 evaluated at the state the observation shows: the physics substeps are run with
@@ -339,7 +341,7 @@ class H1Env(gym.Env):
             info["physics_unstable"] = True
             terminated = True
             obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
-            reward = 0.0 if not np.isfinite(reward) else reward
+            reward = info["reward_hb"] = 0.0  # no reward for a step that did not simulate
         truncated = (not terminated) and self._steps >= EPISODE_STEPS
         return obs, float(reward), terminated, truncated, info
 

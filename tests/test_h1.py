@@ -220,6 +220,20 @@ def test_time_limit_truncates_at_1000_steps():
         assert truncated == (t == 1000)
 
 
+def test_divergence_terminates_with_finite_obs_and_zero_reward():
+    env = h1.make("stand", seed=0)
+    env.reset()
+    _, _, terminated, _, info = env.step(np.zeros(19))
+    assert not terminated and "physics_unstable" not in info
+    env.data.qvel[:] = 1e20  # blows up on the next substep
+    obs, r, terminated, truncated, info = env.step(np.zeros(19))
+    assert terminated and not truncated and info["physics_unstable"] is True
+    assert np.all(np.isfinite(obs)) and r == 0.0 and info["reward_hb"] == 0.0
+    obs, _ = env.reset()
+    _, _, terminated, _, info = env.step(np.zeros(19))
+    assert not terminated and "physics_unstable" not in info
+
+
 # ----------------------------------------------------------------------------- reward factors
 def _set_state(env, z=0.98, tilt=0.0, xy=(0.0, 0.0), qvel_lin=(0.0, 0.0, 0.0)):
     """Upright-or-tilted (about y) robot with all joints at zero, translating with ``qvel_lin``."""
