@@ -309,7 +309,7 @@ class H1Env(gym.Env):
         return self._obs(), {}
 
     def _warning_count(self) -> int:
-        return int(sum(w.number for w in self.data.warning))
+        return int(self.data.warning.number.sum())
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
