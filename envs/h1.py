@@ -26,16 +26,16 @@ Action (19,)
 
 Observation (51,) ``float32`` = qpos (26) ++ qvel (25):
 
-    ====== ============================================ =========================
-    index  content                                      constant
-    ====== ============================================ =========================
-    0, 1, 2  pelvis x, y, z (world, m)                  OBS_PELVIS_X/Y/Z, OBS_PELVIS_POS
-    3:7    pelvis orientation quaternion (w, x, y, z)   OBS_PELVIS_QUAT
-    7:26   the 19 joint angles, JOINT_NAMES order (rad) OBS_JOINT_POS
-    26:29  pelvis linear velocity (world frame, m/s)    OBS_PELVIS_LINVEL
-    29:32  pelvis angular velocity (pelvis frame, rad/s) OBS_PELVIS_ANGVEL
-    32:51  the 19 joint velocities (rad/s)              OBS_JOINT_VEL
-    ====== ============================================ =========================
+    ========  ============================================  =================================
+    index     content                                       constant
+    ========  ============================================  =================================
+    0, 1, 2   pelvis x, y, z (world, m)                     OBS_PELVIS_X/_Y/_Z, OBS_PELVIS_POS
+    3:7       pelvis orientation quaternion (w, x, y, z)    OBS_PELVIS_QUAT
+    7:26      the 19 joint angles, JOINT_NAMES order (rad)  OBS_JOINT_POS
+    26:29     pelvis linear velocity (world frame, m/s)     OBS_PELVIS_LINVEL
+    29:32     pelvis angular velocity (pelvis frame, rad/s) OBS_PELVIS_ANGVEL
+    32:51     the 19 joint velocities (rad/s)               OBS_JOINT_VEL
+    ========  ============================================  =================================
 
 Reward (HumanoidBench's formulas, ``tol`` = ``dm_control.utils.rewards.tolerance``)
     * ``standing = tol(head_z, (1.65, inf), margin=1.65/4)`` (gaussian), head = site
