@@ -220,7 +220,8 @@ def test_time_limit_truncates_at_1000_steps():
         assert truncated == (t == 1000)
 
 
-def test_divergence_terminates_with_finite_obs_and_zero_reward():
+def test_divergence_terminates_with_finite_obs_and_zero_reward(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
     env = h1.make("stand", seed=0)
     env.reset()
     _, _, terminated, _, info = env.step(np.zeros(19))
