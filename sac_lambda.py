@@ -442,7 +442,9 @@ def main(args: Args) -> None:
         if resume_ckpt.get("script") != SCRIPT or "actor_optimizer" not in resume_ckpt:
             fail(f"{checkpoint_path(args.resume)} is not a full {SCRIPT} checkpoint (use checkpoints/last.pt)")
         # continue with the saved settings; only the step budget may be extended
-        args = Args(**{**resume_ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps})
+        run_dir = args.resume if os.path.isdir(args.resume) else resume_ckpt["args"]["run_dir"]
+        args = Args(**{**resume_ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps,
+                       "run_dir": run_dir})
     validate(args)
     run_dir = args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
     args.run_dir = run_dir
@@ -469,7 +471,7 @@ def main(args: Args) -> None:
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
     alpha = float(log_alpha.exp()) if args.autotune else args.alpha
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
     energy_scale = None  # set when learning starts
     start_step, best_eval = 0, -np.inf

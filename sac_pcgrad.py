@@ -125,13 +125,14 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 # ----------------------------------------------------------------------------- projection
-def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-30):
+def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     """PCGrad+ on two flat gradients; returns ``(update, stats)``.
 
     If ``g_R . g_E < 0``: ``g_E' = g_E - (g_R.g_E / g_R.g_R) g_R``, else ``g_E' = g_E``;
     ``update = g_R + g_E'`` (a sum). Branch-free (``torch.where``, no ``.item()``) so
-    ``torch.compile``/CUDA graphs can capture it; inputs are divided by their
-    common max-abs first so huge or tiny norms neither overflow nor underflow.
+    ``torch.compile``/CUDA graphs can capture it; the arithmetic runs in float64
+    on inputs divided by their common max-abs, so huge, tiny or very unequal
+    norms neither overflow nor underflow; the update comes back in the input dtype.
 
     Zero gradients: ``g_R = 0`` means no conflict, so ``update = g_E``; ``g_E = 0``
     gives ``update = g_R``; never NaN.
@@ -139,22 +140,25 @@ def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-30):
     ``stats`` (0-dim tensors): ``cos`` (cosine of g_R, g_E), ``conflict`` (1.0 on
     conflict), ``norm_gr``, ``norm_ge``.
     """
-    s = torch.maximum(g_r.abs().max(), g_e.abs().max()).clamp_min(eps)
-    r, e = g_r / s, g_e / s
+    dtype = g_r.dtype
+    g_r64, g_e64 = g_r.double(), g_e.double()
+    s = torch.maximum(g_r64.abs().max(), g_e64.abs().max()).clamp_min(eps)
+    r, e = g_r64 / s, g_e64 / s
     n_r = torch.linalg.vector_norm(r)
     n_e = torch.linalg.vector_norm(e)
     dot = r @ e
     u = r / n_r.clamp_min(eps)
     conflict = dot < 0
-    e_proj = torch.where(conflict, e - (u @ e) * u, e)
-    update = (r + e_proj) * s
+    proj = e - (u @ e) * u
+    proj = proj - (u @ proj) * u  # second Gram-Schmidt pass: orthogonal to float precision
+    update = ((r + torch.where(conflict, proj, e)) * s).to(dtype)
     stats = {
         "cos": dot / (n_r * n_e).clamp_min(eps),
-        "conflict": conflict.to(g_r.dtype),
+        "conflict": conflict.double(),
         "norm_gr": n_r * s,
         "norm_ge": n_e * s,
     }
-    return update, stats
+    return update, {k: v.to(dtype) for k, v in stats.items()}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -487,7 +491,9 @@ def main(args: Args) -> None:
         if resume_ckpt.get("script") != SCRIPT or "actor_optimizer" not in resume_ckpt:
             fail(f"{checkpoint_path(args.resume)} is not a full {SCRIPT} checkpoint (use checkpoints/last.pt)")
         # continue with the saved settings; only the step budget may be extended
-        args = Args(**{**resume_ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps})
+        run_dir = args.resume if os.path.isdir(args.resume) else resume_ckpt["args"]["run_dir"]
+        args = Args(**{**resume_ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps,
+                       "run_dir": run_dir})
     validate(args)
     run_dir = args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
     args.run_dir = run_dir
@@ -514,7 +520,7 @@ def main(args: Args) -> None:
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
     alpha = float(log_alpha.exp()) if args.autotune else args.alpha
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
     energy_scale = None  # set when learning starts
     start_step, best_eval, diag = 0, -np.inf, {}

@@ -134,14 +134,15 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 # ----------------------------------------------------------------------------- projection
-def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-30):
+def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     """PEGrad (Algorithm 1) on two flat gradients; returns ``(update, stats)``.
 
     ``g_E_perp = g_E - (g_R.g_E / g_R.g_R) g_R``; if ``||g_E_perp|| > ||g_R||`` it is
     rescaled to ``||g_R||``; ``update = g_R + g_E_perp``. Branch-free (no ``.item()``,
     no Python ``if`` on values) so ``torch.compile``/CUDA graphs can capture it.
-    Both inputs are first divided by their common max-abs so huge or tiny norms
-    neither overflow nor underflow (the map is positively homogeneous).
+    The arithmetic runs in float64 on inputs divided by their common max-abs, so
+    huge, tiny or very unequal norms neither overflow nor underflow (the map is
+    positively homogeneous); the update comes back in the input dtype.
 
     Zero gradients: ``g_R = 0`` gives ``update = 0`` (the norm bound
     ``||g_E_perp|| <= ||g_R|| = 0`` leaves no room for an energy step); ``g_E = 0``
@@ -149,24 +150,28 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-30):
 
     ``stats`` (0-dim tensors): ``cos`` (cosine of g_R, g_E), ``norm_gr``, ``norm_ge``,
     ``norm_ge_perp`` (after the rescale), ``rescaled`` (1.0 where the rescale fired).
+    ``update - g_r`` is the rescaled ``g_E_perp``.
     """
-    s = torch.maximum(g_r.abs().max(), g_e.abs().max()).clamp_min(eps)
-    r, e = g_r / s, g_e / s
+    dtype = g_r.dtype
+    g_r64, g_e64 = g_r.double(), g_e.double()
+    s = torch.maximum(g_r64.abs().max(), g_e64.abs().max()).clamp_min(eps)
+    r, e = g_r64 / s, g_e64 / s
     n_r = torch.linalg.vector_norm(r)
     n_e = torch.linalg.vector_norm(e)
     u = r / n_r.clamp_min(eps)  # unit task direction (zero vector if g_R = 0)
     perp = e - (u @ e) * u
+    perp = perp - (u @ perp) * u  # second Gram-Schmidt pass: orthogonal to float precision
     n_p = torch.linalg.vector_norm(perp)
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
-    update = (r + scale * perp) * s
+    update = ((r + scale * perp) * s).to(dtype)
     stats = {
         "cos": (r @ e) / (n_r * n_e).clamp_min(eps),
         "norm_gr": n_r * s,
         "norm_ge": n_e * s,
         "norm_ge_perp": scale * n_p * s,
-        "rescaled": (n_p > n_r).to(g_r.dtype),
+        "rescaled": (n_p > n_r).double(),
     }
-    return update, stats
+    return update, {k: v.to(dtype) for k, v in stats.items()}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -499,7 +504,9 @@ def main(args: Args) -> None:
         if resume_ckpt.get("script") != SCRIPT or "actor_optimizer" not in resume_ckpt:
             fail(f"{checkpoint_path(args.resume)} is not a full {SCRIPT} checkpoint (use checkpoints/last.pt)")
         # continue with the saved settings; only the step budget may be extended
-        args = Args(**{**resume_ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps})
+        run_dir = args.resume if os.path.isdir(args.resume) else resume_ckpt["args"]["run_dir"]
+        args = Args(**{**resume_ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps,
+                       "run_dir": run_dir})
     validate(args)
     run_dir = args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
     args.run_dir = run_dir
@@ -526,7 +533,7 @@ def main(args: Args) -> None:
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
     alpha = float(log_alpha.exp()) if args.autotune else args.alpha
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
     energy_scale = None  # set when learning starts
     start_step, best_eval, diag = 0, -np.inf, {}

@@ -1,0 +1,200 @@
+"""Projection identities of PEGrad (Algorithm 1) and PCGrad+, property-based.
+
+Every script that carries its own copy of a projection is checked here:
+``sac_pegrad.pegrad_project``, ``sac_pcgrad.pcgrad_project`` and, once it
+exists, ``ppo_pegrad_go2.pegrad_project``.
+"""
+
+import importlib
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+import sac_pcgrad
+import sac_pegrad
+
+
+def _pegrad_impls():
+    impls = [sac_pegrad.pegrad_project]
+    try:
+        impls.append(importlib.import_module("ppo_pegrad_go2").pegrad_project)
+    except (ImportError, AttributeError):
+        pass
+    return impls
+
+
+PEGRAD = _pegrad_impls()
+PEGRAD_IDS = [f"{f.__module__}.{f.__name__}" for f in PEGRAD]
+
+DIM = st.integers(1, 300)
+SCALE = st.sampled_from([1e-30, 1e-12, 1e-6, 1.0, 1e6, 1e12, 1e30])
+
+
+@st.composite
+def grad_pair(draw):
+    n = draw(DIM)
+    elems = st.floats(-1.0, 1.0, width=32, allow_nan=False)
+    r = draw(arrays(np.float32, n, elements=elems))
+    e = draw(arrays(np.float32, n, elements=elems))
+    sr, se = draw(SCALE), draw(SCALE)
+    r = (r.astype(np.float64) * sr).astype(np.float32)
+    e = (e.astype(np.float64) * se).astype(np.float32)
+    return torch.from_numpy(r), torch.from_numpy(e)
+
+
+def norm64(x):
+    return float(np.linalg.norm(x.double().numpy()))
+
+
+def dot64(x, y):
+    return float(x.double().numpy() @ y.double().numpy())
+
+
+@pytest.mark.parametrize("project", PEGRAD, ids=PEGRAD_IDS)
+@settings(max_examples=300, deadline=None)
+@given(grad_pair())
+def test_pegrad_orthogonal_and_bounded(project, pair):
+    g_r, g_e = pair
+    update, stats = project(g_r, g_e)
+    assert update.dtype == g_r.dtype and update.shape == g_r.shape
+    assert torch.isfinite(update).all()
+    ge_perp = update.double() - g_r.double()
+    n_r, n_e, n_p = norm64(g_r), norm64(g_e), float(np.linalg.norm(ge_perp.numpy()))
+    # g_R . g_E_perp = 0 (relative to the natural scale of the product)
+    assert abs(float(g_r.double() @ ge_perp)) <= 1e-5 * n_r * max(n_e, n_r) + 1e-300
+    # ||g_E_perp|| <= ||g_R|| (1 + 1e-6)
+    assert n_p <= n_r * (1 + 1e-6)
+    # diagnostics are finite and agree with the vectors
+    for k, v in stats.items():
+        assert torch.isfinite(v).all(), k
+    assert float(stats["norm_gr"]) == pytest.approx(n_r, rel=1e-4, abs=1e-35)
+    assert float(stats["norm_ge"]) == pytest.approx(n_e, rel=1e-4, abs=1e-35)
+    assert float(stats["norm_ge_perp"]) == pytest.approx(n_p, rel=1e-3, abs=1e-4 * n_r + 1e-35)
+    assert -1.0 - 1e-5 <= float(stats["cos"]) <= 1.0 + 1e-5
+
+
+@pytest.mark.parametrize("project", PEGRAD, ids=PEGRAD_IDS)
+@settings(max_examples=200, deadline=None)
+@given(arrays(np.float32, st.integers(2, 200), elements=st.floats(-1, 1, width=32)),
+       st.floats(-100, 100).filter(lambda c: abs(c) > 1e-3), SCALE)
+def test_pegrad_parallel_energy_gradient_leaves_g_r(project, r, c, scale):
+    g_r = torch.from_numpy((r.astype(np.float64) * scale).astype(np.float32))
+    if norm64(g_r) == 0:
+        return
+    g_e = (g_r.double() * c).float()
+    update, _ = project(g_r, g_e)
+    assert norm64(update.double() - g_r.double()) <= 1e-4 * norm64(g_r)
+
+
+@pytest.mark.parametrize("project", PEGRAD, ids=PEGRAD_IDS)
+@settings(max_examples=200, deadline=None)
+@given(grad_pair(), st.floats(0.01, 0.99))
+def test_pegrad_small_orthogonal_energy_gradient_passes_unchanged(project, pair, frac):
+    g_r, g_e = pair
+    r64, e64 = g_r.double(), g_e.double()
+    if norm64(g_r) == 0 or g_r.numel() < 2:
+        return
+    e_norm = float(e64.norm())
+    e64 = e64 - (e64 @ r64) / (r64 @ r64) * r64
+    e64 = e64 - (e64 @ r64) / (r64 @ r64) * r64
+    if float(e64.norm()) <= 1e-6 * e_norm:  # g_E (numerically) parallel to g_R: no orthogonal part to keep
+        return
+    e64 = e64 / e64.norm() * frac * r64.norm()  # orthogonal and smaller than g_R
+    g_e = e64.float()
+    update, stats = project(g_r, g_e)
+    expected = g_r.double() + g_e.double()
+    assert norm64(update.double() - expected) <= 1e-5 * norm64(g_r)
+    assert float(stats["rescaled"]) == 0.0
+
+
+@pytest.mark.parametrize("project", PEGRAD, ids=PEGRAD_IDS)
+def test_pegrad_rescale_fires_for_large_orthogonal_gradient(project):
+    g_r = torch.tensor([1.0, 0.0, 0.0])
+    g_e = torch.tensor([5.0, 3.0, 4.0])  # perp = (0, 3, 4), norm 5 > 1
+    update, stats = project(g_r, g_e)
+    torch.testing.assert_close(update, torch.tensor([1.0, 0.6, 0.8]))
+    assert float(stats["rescaled"]) == 1.0 and float(stats["norm_ge_perp"]) == pytest.approx(1.0)
+    assert float(stats["cos"]) == pytest.approx(5 / np.sqrt(50))
+
+
+@pytest.mark.parametrize("project", PEGRAD, ids=PEGRAD_IDS)
+def test_pegrad_zero_gradients_are_safe(project):
+    z, v = torch.zeros(7), torch.arange(1.0, 8.0)
+    for g_r, g_e, expected in [(z, v, z), (v, z, v), (z, z, z)]:
+        update, stats = project(g_r, g_e)
+        torch.testing.assert_close(update, expected)
+        assert all(torch.isfinite(x).all() for x in stats.values())
+
+
+@pytest.mark.parametrize("project", PEGRAD + [sac_pcgrad.pcgrad_project],
+                         ids=PEGRAD_IDS + ["sac_pcgrad.pcgrad_project"])
+def test_projection_is_branch_free(project):
+    """vmap refuses data-dependent Python control flow and .item(): a batched call must
+    work and agree with per-sample calls."""
+    torch.manual_seed(0)
+    g_r, g_e = torch.randn(16, 50), torch.randn(16, 50)
+    g_e[:4] = -g_r[:4] * 3.0  # conflicts; some rescales
+    g_r[4] = 0.0
+    batched, bstats = torch.func.vmap(project)(g_r, g_e)
+    for i in range(16):
+        single, sstats = project(g_r[i], g_e[i])
+        torch.testing.assert_close(batched[i], single, rtol=1e-5, atol=1e-6)
+        for k in sstats:
+            torch.testing.assert_close(bstats[k][i], sstats[k], rtol=1e-5, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- PCGrad+
+@settings(max_examples=300, deadline=None)
+@given(grad_pair())
+def test_pcgrad_sum_without_conflict_projection_with_conflict(pair):
+    g_r, g_e = pair
+    update, stats = sac_pcgrad.pcgrad_project(g_r, g_e)
+    assert torch.isfinite(update).all()
+    d = dot64(g_r, g_e)
+    n_r, n_e = norm64(g_r), norm64(g_e)
+    if float(stats["conflict"]) == 0.0:
+        assert d >= -1e-6 * n_r * n_e  # float32 dot may round a tiny negative to 0
+        expected = g_r.double() + g_e.double()
+        assert norm64(update.double() - expected) <= 1e-6 * (n_r + n_e)
+    else:
+        assert d < 1e-6 * n_r * n_e
+        ge = update.double() - g_r.double()
+        assert abs(float(g_r.double() @ ge)) <= 1e-5 * n_r * max(n_e, n_r)
+        # the projection only removes the g_R component: the remainder is g_E's perp part
+        e_perp = g_e.double() - (g_e.double() @ g_r.double()) / (g_r.double() @ g_r.double()) * g_r.double()
+        # (float32 output: a g_E part far below g_R's precision is rounded away)
+        assert float((ge - e_perp).norm()) <= 1e-4 * n_e + 1e-6 * n_r
+
+
+def test_pcgrad_examples_and_zeros():
+    g_r = torch.tensor([1.0, 0.0])
+    up, st_ = sac_pcgrad.pcgrad_project(g_r, torch.tensor([-2.0, 3.0]))  # conflict
+    torch.testing.assert_close(up, torch.tensor([1.0, 3.0]))
+    assert float(st_["conflict"]) == 1.0
+    up, st_ = sac_pcgrad.pcgrad_project(g_r, torch.tensor([2.0, 3.0]))  # no conflict: plain sum
+    torch.testing.assert_close(up, torch.tensor([3.0, 3.0]))
+    assert float(st_["conflict"]) == 0.0
+    z, v = torch.zeros(3), torch.tensor([1.0, -2.0, 3.0])
+    torch.testing.assert_close(sac_pcgrad.pcgrad_project(z, v)[0], v)
+    torch.testing.assert_close(sac_pcgrad.pcgrad_project(v, z)[0], v)
+    torch.testing.assert_close(sac_pcgrad.pcgrad_project(z, z)[0], z)
+
+
+@pytest.mark.parametrize("project", PEGRAD + [sac_pcgrad.pcgrad_project],
+                         ids=PEGRAD_IDS + ["sac_pcgrad.pcgrad_project"])
+@pytest.mark.parametrize("sr,se", [(1e-30, 1e6), (1e6, 1e-30), (1e-30, 1e30), (1e30, 1e-30)])
+def test_very_unequal_norms(project, sr, se):
+    g_r = torch.tensor([0.6, 0.8, 0.0]) * sr
+    g_e = torch.tensor([-1.0, 0.5, 2.0]) * se  # conflicting, with an orthogonal part
+    update, stats = project(g_r, g_e)
+    ge = update.double() - g_r.double()
+    n_r, n_e = norm64(g_r), norm64(g_e)
+    assert torch.isfinite(update).all()
+    assert abs(float(g_r.double() @ ge)) <= 1e-5 * n_r * max(n_e, n_r)
+    if project is not sac_pcgrad.pcgrad_project:
+        assert float(ge.norm()) <= n_r * (1 + 1e-6)
+        assert float(stats["rescaled"]) == float(se > sr)
