@@ -1,0 +1,203 @@
+"""Update-cost benchmark of the SAC family (figures, not a test).
+
+    python scripts/bench_update.py                     # per-update ms, dog dims, MLP and SimBa
+    python scripts/bench_update.py --sps --sps-env cheetah-run --sps-arch mlp
+
+Part 1, ms per update (median of --repeats timings of --iters updates each, the
+methods interleaved so machine noise hits all alike), observation 223 / action
+38 (dog) by default:
+* critic: one update of the 4-member critic ensemble (task twin + energy twin);
+* actor, lambda: scalarised loss, one backward (``sac_lambda.actor_gradient``);
+* actor, PCGrad+ / PEGrad: both gradients + projection + Adam step;
+* ways to get the two actor gradients of one forward pass, all exact:
+  ``two-backward`` (two ``autograd.grad`` through actor and critics,
+  ``retain_graph``), ``batched`` (one ``autograd.grad`` of the stacked losses
+  with ``is_grads_batched``), ``split`` (one critic backward on two detached
+  action copies + two actor VJPs; what the scripts use).
+
+Part 2 (``--sps``): full training-loop steps/s of the three scripts side by
+side on one env (TensorBoard ``charts/SPS`` at the end of each run; the
+warm-up steps are identical for all three), in alternating rounds, and the
+ratios to ``sac_lambda.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import sac_lambda  # noqa: E402
+import sac_pcgrad  # noqa: E402
+import sac_pegrad  # noqa: E402
+
+
+def timeit(fn, iters: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    return (time.perf_counter() - t0) / iters * 1e3
+
+
+def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: int, iters: int, repeats: int):
+    torch.manual_seed(0)
+    args = sac_pegrad.Args(arch=arch, hidden_dim=hidden)
+    actor = sac_pegrad.Actor(obs_dim, act_dim, args)
+    qf = sac_pegrad.Critics(obs_dim, act_dim, args)
+    qf_t = sac_pegrad.Critics(obs_dim, act_dim, args)
+    params = list(actor.parameters())
+    a_opt = torch.optim.Adam(params, lr=3e-4)
+    q_opt = torch.optim.Adam(qf.parameters(), lr=1e-3)
+    obs, nxt = torch.randn(batch, obs_dim), torch.randn(batch, obs_dim)
+    act, rew, en, term = torch.rand(batch, act_dim) * 2 - 1, torch.rand(batch), torch.rand(batch), torch.zeros(batch)
+    alpha, scale, lam = 0.2, 1.0, 0.01
+
+    def critic():
+        with torch.no_grad():
+            a2, lp2 = actor.sample(nxt)
+            qt = qf_t(nxt, a2)
+            tr = rew + 0.99 * (1 - term) * (torch.min(qt[0], qt[1]) - alpha * lp2)
+            te = en + 0.99 * (1 - term) * torch.max(qt[2], qt[3])
+            tg = torch.stack([tr, tr, te, te])
+        q_opt.zero_grad(set_to_none=True)
+        ((qf(obs, act) - tg) ** 2).mean(1).sum().backward()
+        q_opt.step()
+
+    def step_with(flat):
+        sac_pegrad.assign_flat_grad(params, flat)
+        a_opt.step()
+
+    def actor_lambda():
+        g, *_ = sac_lambda.actor_gradient(actor, qf, obs, alpha, scale, lam, params)
+        step_with(g)
+
+    def actor_pcgrad():
+        g_r, g_e, *_ = sac_pcgrad.actor_gradients(actor, qf, obs, alpha, scale, params)
+        step_with(sac_pcgrad.pcgrad_project(g_r, g_e)[0])
+
+    def actor_pegrad():
+        g_r, g_e, *_ = sac_pegrad.actor_gradients(actor, qf, obs, alpha, scale, params)
+        step_with(sac_pegrad.pegrad_project(g_r, g_e)[0])
+
+    def losses():
+        a, logp = actor.sample(obs)
+        q = qf(obs, a)
+        return (alpha * logp - torch.min(q[0], q[1])).mean(), (alpha * logp + scale * torch.max(q[2], q[3])).mean()
+
+    def two_backward():
+        l_r, l_e = losses()
+        g_r = torch.autograd.grad(l_r, params, retain_graph=True)
+        g_e = torch.autograd.grad(l_e, params)
+        return torch.cat([g.reshape(-1) for g in g_r]), torch.cat([g.reshape(-1) for g in g_e])
+
+    def batched():
+        l_r, l_e = losses()
+        gs = torch.autograd.grad(torch.stack([l_r, l_e]), params, grad_outputs=torch.eye(2), is_grads_batched=True)
+        flat = torch.cat([g.reshape(2, -1) for g in gs], 1)
+        return flat[0], flat[1]
+
+    def split():
+        return sac_pegrad.actor_gradients(actor, qf, obs, alpha, scale, params)[:2]
+
+    # exactness of the alternatives (same sampled action)
+    ref = None
+    exact = {}
+    for name, fn in (("two-backward", two_backward), ("batched", batched), ("split", split)):
+        torch.manual_seed(1)
+        try:
+            g = fn()
+        except Exception as e:  # noqa: BLE001 - report, do not crash the benchmark
+            exact[name] = f"unavailable ({type(e).__name__})"
+            continue
+        if ref is None:
+            ref = g
+        err = max(float((a - b).abs().max() / b.abs().max().clamp_min(1e-30)) for a, b in zip(g, ref))
+        exact[name] = f"max rel diff {err:.1e}"
+
+    fns = {"critic update": critic, "actor: lambda": actor_lambda, "actor: PCGrad+": actor_pcgrad,
+           "actor: PEGrad": actor_pegrad}
+    fns.update({f"grads: {k}": v for k, v in (("two-backward", two_backward), ("batched", batched),
+                                               ("split", split)) if not exact[k].startswith("unavail")})
+    for fn in fns.values():
+        fn()  # warm-up
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            times[k].append(timeit(fn, iters))
+    return {k: float(np.median(v)) for k, v in times.items()}, exact
+
+
+def sps_benchmark(env: str, arch: str, hidden: int, steps: int, learning_starts: int, rounds: int):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scripts = {"sac_lambda": (sac_lambda, {"lam": 0.01}), "sac_pcgrad": (sac_pcgrad, {}),
+               "sac_pegrad": (sac_pegrad, {})}
+    sps = {k: [] for k in scripts}
+    for _ in range(rounds):
+        for name, (mod, extra) in scripts.items():
+            with tempfile.TemporaryDirectory() as d:
+                args = mod.Args(env=env, arch=arch, hidden_dim=hidden, total_timesteps=learning_starts + steps,
+                                learning_starts=learning_starts, eval_every=0, eval_episodes=1,
+                                log_every=learning_starts + steps - 1, print_every=10**9, checkpoint_every=0,
+                                run_dir=d, **extra)
+                mod.main(args)
+                ea = EventAccumulator(d)
+                ea.Reload()
+                sps[name].append(ea.Scalars("charts/SPS")[-1].value)
+    return sps
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--obs-dim", type=int, default=223)
+    p.add_argument("--act-dim", type=int, default=38)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--hidden-dim", type=int, default=256)
+    p.add_argument("--archs", nargs="+", default=["mlp", "simba"])
+    p.add_argument("--iters", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--sps", action="store_true", help="also measure full training-loop SPS of the three scripts")
+    p.add_argument("--sps-env", default="cheetah-run")
+    p.add_argument("--sps-arch", default="mlp")
+    p.add_argument("--sps-hidden-dim", type=int, default=256)
+    p.add_argument("--sps-steps", type=int, default=1000, help="training steps after learning starts")
+    p.add_argument("--sps-learning-starts", type=int, default=500)
+    p.add_argument("--sps-rounds", type=int, default=3)
+    a = p.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, obs {a.obs_dim}, act {a.act_dim}, "
+          f"batch {a.batch_size}, hidden {a.hidden_dim}")
+    for arch in a.archs:
+        t, exact = update_benchmarks(arch, a.obs_dim, a.act_dim, a.batch_size, a.hidden_dim, a.iters, a.repeats)
+        print(f"\n[{arch}] ms per update (median of {a.repeats} x {a.iters})")
+        for k, v in t.items():
+            print(f"  {k:<24}{v:9.2f}")
+        print(f"  PEGrad / lambda actor update: {t['actor: PEGrad'] / t['actor: lambda']:.3f}x")
+        per_step = {m: t["critic update"] + t[f"actor: {m}"] for m in ("lambda", "PCGrad+", "PEGrad")}
+        print("  per env step (1 critic + 1 actor update on average): "
+              + ", ".join(f"{m} {v:.2f} ms" for m, v in per_step.items())
+              + f"; PEGrad/lambda throughput {per_step['lambda'] / per_step['PEGrad']:.3f}x")
+        print("  exactness vs two-backward: " + "; ".join(f"{k}: {v}" for k, v in exact.items()))
+    if a.sps:
+        sps = sps_benchmark(a.sps_env, a.sps_arch, a.sps_hidden_dim, a.sps_steps, a.sps_learning_starts,
+                            a.sps_rounds)
+        print(f"\ntraining SPS on {a.sps_env} ({a.sps_arch}, hidden {a.sps_hidden_dim}, {a.sps_learning_starts} "
+              f"warm-up + {a.sps_steps} learning steps, {a.sps_rounds} alternating rounds)")
+        base = np.array(sps["sac_lambda"])
+        for name, v in sps.items():
+            v = np.array(v)
+            print(f"  {name:<12} median SPS {np.median(v):8.1f}   ratio to sac_lambda {np.median(v / base):.3f}"
+                  f"   rounds {', '.join(f'{x:.0f}' for x in v)}")
+
+
+if __name__ == "__main__":
+    main()
