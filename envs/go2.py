@@ -1,0 +1,822 @@
+"""Unitree Go2 standing-and-walking (SaW) velocity task on plain MuJoCo, single and batched.
+
+    from envs.go2 import Go2VecEnv, make, load_demos
+    env = make("saw", seed=0)                          # one gymnasium.Env (make_env("go2-saw") wraps it)
+    venv = Go2VecEnv(num_envs=64, seed=0)              # N envs stepped together (PPO)
+    obs = venv.reset()                                 # (N, 48) float32
+    obs, reward, terminated, truncated, info = venv.step(actions)   # actions (N, 12)
+
+Model: ``envs/assets/go2/go2.xml`` (numbers from Unitree's go2.xml, BSD-3). Its 12 torque
+motors (Unitree order FR, FL, RR, RL) are turned, in the compiled model, into MuJoCo affine
+servos: gain ``Kp``, bias ``-Kp q - Kd qd``, force range = the motor's torque limit, so that
+in every physics substep MuJoCo applies exactly ``tau = clip(Kp (q* - q) - Kd qd, -limit,
+limit)`` with ``q* = q_default + 0.25 a`` (``data.ctrl`` holds ``q*``). ``data.actuator_force``
+is therefore the clipped PD torque and energy is read from it as in every other env.
+
+Task (legged_gym / IsaacLab Go2 velocity conventions, FACTS.md section 5):
+
+* sim dt 0.005 s, decimation 4: policy step ``dt`` = 0.02 s (50 Hz); episodes of 20 s;
+* Kp 20, Kd 0.5, action scale 0.25, actions clipped to ``[-ACTION_CLIP, ACTION_CLIP]``;
+  actions, joint observations and AMP frames are in qpos order (FL, FR, RL, RR; hip, thigh,
+  calf each);
+* observation (48) = base lin vel (base frame) x2 | base ang vel x0.25 | projected gravity |
+  command (vx, vy, wz) x(2, 2, 0.25) | q - q_default | qd x0.05 | last (clipped) action;
+  uniform noise (physical units, before scaling) lin vel 0.1, ang vel 0.2, gravity 0.05,
+  q 0.01, qd 1.5 when ``obs_noise``;
+* commands vx, vy, wz ~ U(-1, 1), resampled every 10 s; with probability ``ZERO_COMMAND_PROB``
+  the command is exactly (0, 0, 0) (standing); otherwise |v_xy| < 0.2 sets v_xy to 0;
+  ``fixed_command=(vx, vy, wz)`` disables sampling (evaluation: (0.5, 0, 0) walking,
+  (0, 0, 0) standing);
+* termination: any base-floor contact, |roll| > 0.8, |pitch| > 1.0, base height < 0.15 m;
+  truncation at 20 s (1000 steps);
+* domain randomisation (``domain_randomization``), resampled at every reset: friction of all
+  geoms U(0.5, 1.25), each link mass x U(0.9, 1.1) (inertia scaled alike), base mass
+  +U(-1, 1) kg; pushes every 15 s set the base xy velocity to U(-1, 1) m/s.
+
+Reward terms (``info["reward_terms"]``, each already weighted with the paper's weights and
+multiplied by ``dt`` as IsaacLab's and legged_gym's reward managers do; ``REWARD_WEIGHTS``):
+``lin_vel_xy`` 1.5 exp(-|v_cmd,xy - v_xy|^2 / 0.25), ``ang_vel_yaw`` 0.75 exp(-(w_cmd - w_z)^2
+/ 0.25), ``feet_air_time`` 0.25 sum_feet (t_air - 0.5) [first contact] (only if |v_cmd,xy| >
+0.1), ``lin_vel_z`` -2 v_z^2, ``ang_vel_xy`` -0.05 |w_xy|^2, ``orientation`` -2.5 (roll^2 +
+pitch^2), ``torque`` -0.0002 |tau|^2 (mean over the substeps). ``reward`` is the sum of all
+terms except ``torque`` (the PPO script adds it for the penalty baseline; the AMP style
+reward, weight 0.4, comes from the discriminator and should be multiplied by ``dt`` as well).
+
+Energy: ``info["energy"]`` etc. follow :class:`envs.energy.EnergyMeter` (sum |tau| of the
+applied torques, averaged over the 4 substeps). The single env feeds an ``EnergyMeter`` from
+``data.actuator_force`` after every ``mj_step``; the batched env computes the same formula
+vectorised from ``actuatorfrc``/``actuatorvel`` sensors (equal; tested).
+
+Simulation core: one compiled MjModel (one per env with domain randomisation), N states.
+Two backends step them, with identical results (tested bit-for-bit): ``"rollout"``
+(``mujoco.rollout``, C loop over the substeps, threads across envs; the default) and
+``"loop"`` (a Python loop of ``mj_step`` over N MjData; used by the single env). The
+constraint solver's warm start is cleared at the start of each policy step in both
+(``mujoco.rollout`` starts from a zero warm start; results differ from a carried warm start
+only within the solver tolerance).
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless default; users can override
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import mujoco
+from mujoco import rollout as mj_rollout
+import numpy as np
+
+from envs.energy import EnergyMeter, check_energy_mode, check_energy_weights
+
+ASSET_DIR = Path(__file__).resolve().parent / "assets" / "go2"
+XML_PATH = ASSET_DIR / "go2.xml"
+DEMO_PATH = ASSET_DIR / "go2_demos.npz"
+
+TASKS = ("saw",)
+
+# ------------------------------------------------------------------ orders (the one mapping)
+LEGS_QPOS = ("FL", "FR", "RL", "RR")      # qpos / qvel / observation / action / AMP order
+LEGS_ACTUATOR = ("FR", "FL", "RR", "RL")  # the model's actuator order (Unitree's)
+PARTS = ("hip", "thigh", "calf")
+JOINT_NAMES = tuple(f"{leg}_{p}_joint" for leg in LEGS_QPOS for p in PARTS)
+ACTUATOR_NAMES = tuple(f"{leg}_{p}" for leg in LEGS_ACTUATOR for p in PARTS)
+FOOT_NAMES = LEGS_QPOS
+#: ``x_act = x_qpos[QPOS_TO_ACT]``: for each actuator, the index of its joint in qpos order
+QPOS_TO_ACT = np.array([JOINT_NAMES.index(a + "_joint") for a in ACTUATOR_NAMES], dtype=np.int64)
+#: ``x_qpos = x_act[ACT_TO_QPOS]``
+ACT_TO_QPOS = np.argsort(QPOS_TO_ACT)
+
+
+def to_actuator_order(x: np.ndarray) -> np.ndarray:
+    """Joint-indexed values (last axis, qpos order FL, FR, RL, RR) -> actuator order (FR, FL, RR, RL)."""
+    return np.asarray(x)[..., QPOS_TO_ACT]
+
+
+def to_qpos_order(x: np.ndarray) -> np.ndarray:
+    """Actuator-indexed values (last axis, FR, FL, RR, RL) -> qpos order (FL, FR, RL, RR)."""
+    return np.asarray(x)[..., ACT_TO_QPOS]
+
+
+# ------------------------------------------------------------------ task constants
+SIM_DT = 0.005
+DECIMATION = 4
+DT = SIM_DT * DECIMATION
+KP = 20.0
+KD = 0.5
+ACTION_SCALE = 0.25
+ACTION_CLIP = 10.0
+EPISODE_SECONDS = 20.0
+MAX_EPISODE_STEPS = int(round(EPISODE_SECONDS / DT))
+#: default joint positions, qpos order (hip +-0.1 left +, thigh 0.8 front / 1.0 rear, calf -1.5)
+DEFAULT_DOF_POS = np.array([0.1, 0.8, -1.5, -0.1, 0.8, -1.5, 0.1, 1.0, -1.5, -0.1, 1.0, -1.5])
+#: torque limits (N m), qpos order: Unitree's motor ranges (hip, thigh 23.7; knee 45.43)
+TORQUE_LIMITS = np.array([23.7, 23.7, 45.43] * 4)
+OBS_DIM = 48
+ACT_DIM = 12
+AMP_OBS_DIM = 24
+OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "gravity": 1.0, "commands": (2.0, 2.0, 0.25),
+              "dof_pos": 1.0, "dof_vel": 0.05, "actions": 1.0}
+#: uniform noise half-widths in physical units (scaled with the observation)
+OBS_NOISE = {"lin_vel": 0.1, "ang_vel": 0.2, "gravity": 0.05, "dof_pos": 0.01, "dof_vel": 1.5}
+OBS_SLICES = {"lin_vel": slice(0, 3), "ang_vel": slice(3, 6), "gravity": slice(6, 9),
+              "commands": slice(9, 12), "dof_pos": slice(12, 24), "dof_vel": slice(24, 36),
+              "actions": slice(36, 48)}
+REWARD_WEIGHTS = {"lin_vel_xy": 1.5, "ang_vel_yaw": 0.75, "feet_air_time": 0.25, "lin_vel_z": -2.0,
+                  "ang_vel_xy": -0.05, "orientation": -2.5, "torque": -0.0002}
+TASK_REWARD_TERMS = tuple(k for k in REWARD_WEIGHTS if k != "torque")
+TRACKING_SIGMA = 0.25
+AIR_TIME_THRESHOLD = 0.5
+AIR_TIME_COMMAND_MIN = 0.1
+CONTACT_FORCE_MIN = 1.0
+COMMAND_RANGES = {"vx": (-1.0, 1.0), "vy": (-1.0, 1.0), "wz": (-1.0, 1.0)}
+COMMAND_RESAMPLE_STEPS = int(round(10.0 / DT))
+ZERO_COMMAND_PROB = 0.2
+SMALL_COMMAND = 0.2
+MAX_ROLL = 0.8
+MAX_PITCH = 1.0
+MIN_BASE_HEIGHT = 0.15
+FRICTION_RANGE = (0.5, 1.25)
+LINK_MASS_SCALE = (0.9, 1.1)
+BASE_MASS_ADD = (-1.0, 1.0)
+PUSH_STEPS = int(round(15.0 / DT))
+PUSH_VEL = 1.0
+INIT_JOINT_NOISE = 0.1
+INIT_VEL_NOISE = 0.1
+INIT_CLEARANCE = 0.01
+
+_SIG = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+class Go2Error(ValueError):
+    """Bad Go2 configuration (the message names the valid choices)."""
+
+
+def _err(msg: str) -> Exception:
+    try:
+        from envs import EnvError
+        return EnvError(msg)
+    except ImportError:  # pragma: no cover
+        return Go2Error(msg)
+
+
+# ------------------------------------------------------------------ model
+def load_model(pd: bool = True) -> mujoco.MjModel:
+    """The Go2 MjModel; ``pd=True`` turns the torque motors into the task's clipped PD servos."""
+    m = mujoco.MjModel.from_xml_path(str(XML_PATH))
+    if pd:
+        limits = to_actuator_order(TORQUE_LIMITS)
+        if not np.allclose(m.actuator_ctrlrange[:, 1], limits):
+            raise RuntimeError("go2.xml torque limits differ from TORQUE_LIMITS")
+        m.actuator_gaintype[:] = mujoco.mjtGain.mjGAIN_FIXED
+        m.actuator_gainprm[:] = 0.0
+        m.actuator_gainprm[:, 0] = KP
+        m.actuator_biastype[:] = mujoco.mjtBias.mjBIAS_AFFINE
+        m.actuator_biasprm[:] = 0.0
+        m.actuator_biasprm[:, 1] = -KP
+        m.actuator_biasprm[:, 2] = -KD
+        m.actuator_forcerange[:, 0] = -limits
+        m.actuator_forcerange[:, 1] = limits
+        m.actuator_forcelimited[:] = 1
+        m.actuator_ctrllimited[:] = 0
+    return m
+
+
+def pd_torque(q_target, q, qd, kp=KP, kd=KD, limits=TORQUE_LIMITS) -> np.ndarray:
+    """``clip(Kp (q_target - q) - Kd qd, -limits, limits)`` (any consistent joint order)."""
+    return np.clip(kp * (np.asarray(q_target) - q) - kd * np.asarray(qd), -limits, limits)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    qpos_adr: np.ndarray   # (12,) qpos address of each joint, qpos order
+    dof_adr: np.ndarray    # (12,) qvel address of each joint, qpos order
+    s_touch: slice         # touch sensors (4 feet, FOOT_NAMES order)
+    s_base: int            # base contact count sensor
+    s_frc: slice           # actuatorfrc (actuator order)
+    s_vel: slice           # actuatorvel (actuator order)
+    foot_geoms: np.ndarray
+    nsens: int
+
+
+def _layout(m: mujoco.MjModel) -> _Layout:
+    def sadr(name):
+        return int(m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, name)])
+    jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
+    t0 = sadr("FL_touch")
+    assert [sadr(f"{f}_touch") for f in FOOT_NAMES] == list(range(t0, t0 + 4))
+    f0 = sadr(ACTUATOR_NAMES[0] + "_frc")
+    assert [sadr(a + "_frc") for a in ACTUATOR_NAMES] == list(range(f0, f0 + 12))
+    v0 = sadr(ACTUATOR_NAMES[0] + "_vel")
+    assert [sadr(a + "_vel") for a in ACTUATOR_NAMES] == list(range(v0, v0 + 12))
+    return _Layout(
+        qpos_adr=np.array([m.jnt_qposadr[j] for j in jids]),
+        dof_adr=np.array([m.jnt_dofadr[j] for j in jids]),
+        s_touch=slice(t0, t0 + 4), s_base=sadr("base_contact"),
+        s_frc=slice(f0, f0 + 12), s_vel=slice(v0, v0 + 12),
+        foot_geoms=np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f) for f in FOOT_NAMES]),
+        nsens=int(m.nsensordata),
+    )
+
+
+def _standing_height(m: mujoco.MjModel, lay: _Layout) -> float:
+    """Base height at which the feet (default pose, level base) touch the floor."""
+    d = mujoco.MjData(m)
+    d.qpos[2] = 1.0
+    d.qpos[3] = 1.0
+    d.qpos[lay.qpos_adr] = DEFAULT_DOF_POS
+    mujoco.mj_kinematics(m, d)
+    low = (d.geom_xpos[lay.foot_geoms, 2] - m.geom_size[lay.foot_geoms, 0]).min()
+    return float(1.0 - low)
+
+
+# ------------------------------------------------------------------ math (batched)
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions (w, x, y, z) -> (N, 3, 3) rotation (body -> world)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    r = np.empty((q.shape[0], 3, 3))
+    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    r[:, 0, 1] = 2 * (x * y - w * z)
+    r[:, 0, 2] = 2 * (x * z + w * y)
+    r[:, 1, 0] = 2 * (x * y + w * z)
+    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    r[:, 1, 2] = 2 * (y * z - w * x)
+    r[:, 2, 0] = 2 * (x * z - w * y)
+    r[:, 2, 1] = 2 * (y * z + w * x)
+    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def roll_pitch(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll and pitch (ZYX Euler angles) of (N, 4) quaternions (w, x, y, z)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    return roll, pitch
+
+
+# ------------------------------------------------------------------ simulation core
+class Go2Sim:
+    """N Go2 states of one model (or N models) stepped one policy step (4 substeps) at a time.
+
+    ``step(ctrl)`` takes PD targets ``ctrl`` (N, 12) in actuator order and returns the sensor
+    data of every substep (N, 4, nsensordata); ``qpos``/``qvel`` (N, 19)/(N, 18) hold the state.
+    """
+
+    BACKENDS = ("rollout", "loop")
+
+    def __init__(self, num_envs: int, backend: str = "rollout", num_threads: int | None = None,
+                 meters: list | None = None):
+        if backend not in self.BACKENDS:
+            raise _err(f"unknown backend {backend!r}; valid choices: {', '.join(self.BACKENDS)}")
+        self.n = int(num_envs)
+        self.backend = backend
+        self.base_model = load_model(pd=True)
+        self.layout = _layout(self.base_model)
+        self.models = [self.base_model]          # one shared model until randomised
+        self._per_env_models = False
+        self.meters = meters
+        m = self.base_model
+        self.nq, self.nv, self.nu = m.nq, m.nv, m.nu
+        self.nstate = mujoco.mj_stateSize(m, _SIG)
+        self.state = np.zeros((self.n, self.nstate))
+        self._sens = np.zeros((self.n, DECIMATION, self.layout.nsens))
+        self._states_out = np.zeros((self.n, DECIMATION, self.nstate))
+        self._ctrl = np.zeros((self.n, DECIMATION, self.nu))
+        self._scratch = mujoco.MjData(m)
+        if backend == "loop":
+            self.datas = [mujoco.MjData(m) for _ in range(self.n)]
+        else:
+            nth = num_threads if num_threads is not None else min(os.cpu_count() or 1, self.n)
+            self.num_threads = max(1, min(int(nth), self.n))
+            self.datas = [mujoco.MjData(m) for _ in range(self.num_threads)]
+            self._pool = mj_rollout.Rollout(nthread=self.num_threads) if self.num_threads > 1 else None
+        # state vector layout: [time, qpos, qvel, act(0)]
+        self._qpos_sl = slice(1, 1 + self.nq)
+        self._qvel_sl = slice(1 + self.nq, 1 + self.nq + self.nv)
+
+    # ---- per-env model (domain randomisation)
+    def model(self, i: int) -> mujoco.MjModel:
+        return self.models[i] if self._per_env_models else self.base_model
+
+    def use_per_env_models(self) -> None:
+        if not self._per_env_models:
+            self.models = [copy.deepcopy(self.base_model) for _ in range(self.n)]
+            self._per_env_models = True
+
+    def set_const(self, i: int) -> None:
+        mujoco.mj_setConst(self.model(i), self._scratch)
+
+    # ---- state access
+    @property
+    def qpos(self) -> np.ndarray:
+        return self.state[:, self._qpos_sl]
+
+    @property
+    def qvel(self) -> np.ndarray:
+        return self.state[:, self._qvel_sl]
+
+    def set_state(self, i: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        self.state[i] = 0.0
+        self.state[i, self._qpos_sl] = qpos
+        self.state[i, self._qvel_sl] = qvel
+        if self.backend == "loop":
+            d = self.datas[i]
+            mujoco.mj_resetData(self.model(i), d)
+            mujoco.mj_setState(self.model(i), d, self.state[i], _SIG)
+            mujoco.mj_forward(self.model(i), d)
+
+    def set_qvel(self, i: int, qvel: np.ndarray) -> None:
+        self.state[i, self._qvel_sl] = qvel
+        if self.backend == "loop":
+            self.datas[i].qvel[:] = qvel
+
+    # ---- stepping
+    def step(self, ctrl: np.ndarray) -> np.ndarray:
+        """One policy step with PD targets ``ctrl`` (N, 12, actuator order); returns sensors (N, 4, ns)."""
+        if self.backend == "loop":
+            sens = self._sens
+            for i, d in enumerate(self.datas):
+                m = self.model(i)
+                d.ctrl[:] = ctrl[i]
+                d.qacc_warmstart[:] = 0.0
+                meter = self.meters[i] if self.meters is not None else None
+                for k in range(DECIMATION):
+                    mujoco.mj_step(m, d)
+                    sens[i, k] = d.sensordata
+                    if meter is not None:
+                        meter.add(d.actuator_force, d.actuator_velocity)
+                mujoco.mj_getState(m, d, self.state[i], _SIG)
+            return sens
+        self._ctrl[:] = ctrl[:, None, :]
+        model = self.models if self._per_env_models else self.base_model
+        if self._pool is not None:
+            self._pool.rollout(model, self.datas, self.state, self._ctrl, skip_checks=False,
+                               state=self._states_out, sensordata=self._sens)
+        else:
+            mj_rollout.rollout(model, self.datas[0], self.state, self._ctrl,
+                                   state=self._states_out, sensordata=self._sens)
+        self.state[:] = self._states_out[:, -1]
+        return self._sens
+
+    def data(self, i: int = 0) -> mujoco.MjData:
+        """An MjData holding env ``i``'s current state (forward-computed), e.g. for rendering."""
+        if self.backend == "loop":
+            return self.datas[i]
+        d = self._scratch
+        mujoco.mj_setState(self.model(i), d, self.state[i], _SIG)
+        mujoco.mj_forward(self.model(i), d)
+        return d
+
+    def close(self) -> None:
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.close()
+            self._pool = None
+
+
+# ------------------------------------------------------------------ the task (batched)
+class _SaWTask:
+    """The SaW task over a :class:`Go2Sim`, with one random stream per env (env i: seed + i)."""
+
+    def __init__(self, num_envs, seed, energy, energy_weights, fixed_command, domain_randomization,
+                 obs_noise, backend, num_threads, meters=None):
+        self.energy_mode = check_energy_mode(energy)
+        self.energy_weights = check_energy_weights(energy_weights, 12)
+        if fixed_command is not None:
+            fc = np.asarray(fixed_command, dtype=np.float64).reshape(-1)
+            if fc.shape != (3,) or not np.all(np.isfinite(fc)):
+                raise _err(f"fixed_command must be None or 3 finite numbers (vx, vy, wz), got {fixed_command!r}")
+            fixed_command = fc
+        self.n = int(num_envs)
+        if self.n < 1:
+            raise _err(f"num_envs must be >= 1, got {num_envs!r}")
+        self.fixed_command = fixed_command
+        self.domain_randomization = bool(domain_randomization)
+        self.obs_noise = bool(obs_noise)
+        self.sim = Go2Sim(self.n, backend=backend, num_threads=num_threads, meters=meters)
+        if self.domain_randomization:
+            self.sim.use_per_env_models()
+        self.lay = self.sim.layout
+        self.h0 = _standing_height(self.sim.base_model, self.lay) + INIT_CLEARANCE
+        self._base_mass = self.sim.base_model.body_mass.copy()
+        self._base_inertia = self.sim.base_model.body_inertia.copy()
+        self._base_friction = self.sim.base_model.geom_friction.copy()
+        self._base_body = mujoco.mj_name2id(self.sim.base_model, mujoco.mjtObj.mjOBJ_BODY, "base")
+        self.seed(seed)
+        n = self.n
+        self.commands = np.zeros((n, 3))
+        self.last_actions = np.zeros((n, 12))
+        self.air_time = np.zeros((n, 4))
+        self.last_contact = np.zeros((n, 4), dtype=bool)
+        self.episode_step = np.zeros(n, dtype=np.int64)
+        self.ep_return = np.zeros(n)
+        self.ep_energy = np.zeros(n)
+        self._noise_vec = np.concatenate([
+            np.full(3, OBS_NOISE["lin_vel"] * OBS_SCALES["lin_vel"]),
+            np.full(3, OBS_NOISE["ang_vel"] * OBS_SCALES["ang_vel"]),
+            np.full(3, OBS_NOISE["gravity"] * OBS_SCALES["gravity"]),
+            np.zeros(3),
+            np.full(12, OBS_NOISE["dof_pos"] * OBS_SCALES["dof_pos"]),
+            np.full(12, OBS_NOISE["dof_vel"] * OBS_SCALES["dof_vel"]),
+            np.zeros(12)])
+        self._cmd_scale = np.asarray(OBS_SCALES["commands"])
+
+    def seed(self, seed) -> None:
+        base = 0 if seed is None else int(seed)
+        if seed is None:
+            self.rngs = [np.random.default_rng() for _ in range(self.n)]
+        else:
+            self.rngs = [np.random.default_rng(base + i) for i in range(self.n)]
+
+    # ---- resets
+    def _sample_command(self, i: int) -> np.ndarray:
+        if self.fixed_command is not None:
+            return self.fixed_command.copy()
+        rng = self.rngs[i]
+        if rng.random() < ZERO_COMMAND_PROB:
+            return np.zeros(3)
+        c = np.array([rng.uniform(*COMMAND_RANGES["vx"]), rng.uniform(*COMMAND_RANGES["vy"]),
+                      rng.uniform(*COMMAND_RANGES["wz"])])
+        if np.hypot(c[0], c[1]) < SMALL_COMMAND:
+            c[:2] = 0.0
+        return c
+
+    def _randomise(self, i: int) -> None:
+        rng = self.rngs[i]
+        m = self.sim.model(i)
+        m.geom_friction[:] = self._base_friction
+        m.geom_friction[:, 0] = rng.uniform(*FRICTION_RANGE)
+        scale = rng.uniform(*LINK_MASS_SCALE, size=m.nbody)
+        scale[0] = 1.0
+        b = self._base_body
+        scale[b] = (self._base_mass[b] + rng.uniform(*BASE_MASS_ADD)) / self._base_mass[b]
+        m.body_mass[:] = self._base_mass * scale
+        m.body_inertia[:] = self._base_inertia * scale[:, None]
+        self.sim.set_const(i)
+
+    def reset_env(self, i: int) -> None:
+        rng = self.rngs[i]
+        if self.domain_randomization:
+            self._randomise(i)
+        qpos = np.zeros(self.sim.nq)
+        qvel = np.zeros(self.sim.nv)
+        qpos[2] = self.h0
+        qpos[3] = 1.0
+        qpos[self.lay.qpos_adr] = DEFAULT_DOF_POS + rng.uniform(-INIT_JOINT_NOISE, INIT_JOINT_NOISE, 12)
+        qvel[:6] = rng.uniform(-INIT_VEL_NOISE, INIT_VEL_NOISE, 6)
+        self.sim.set_state(i, qpos, qvel)
+        self.commands[i] = self._sample_command(i)
+        self.last_actions[i] = 0.0
+        self.air_time[i] = 0.0
+        self.last_contact[i] = False
+        self.episode_step[i] = 0
+        self.ep_return[i] = 0.0
+        self.ep_energy[i] = 0.0
+
+    # ---- observation pieces
+    def _base_quantities(self):
+        qpos, qvel = self.sim.qpos, self.sim.qvel
+        rot = quat_to_mat(qpos[:, 3:7])
+        lin_b = np.einsum("nji,nj->ni", rot, qvel[:, 0:3])   # R^T v
+        ang_b = qvel[:, 3:6]                                  # free joint: body frame already
+        grav_b = -rot[:, 2, :]                                # R^T (0, 0, -1)
+        return rot, lin_b, ang_b, grav_b
+
+    def observe(self, idx=None) -> np.ndarray:
+        """Observations (len(idx), 48) float64 of envs ``idx`` (all if None), with noise."""
+        idx = np.arange(self.n) if idx is None else np.asarray(idx)
+        _, lin_b, ang_b, grav_b = self._base_quantities()
+        q = self.sim.qpos[:, self.lay.qpos_adr]
+        qd = self.sim.qvel[:, self.lay.dof_adr]
+        obs = np.concatenate([
+            lin_b[idx] * OBS_SCALES["lin_vel"], ang_b[idx] * OBS_SCALES["ang_vel"],
+            grav_b[idx] * OBS_SCALES["gravity"], self.commands[idx] * self._cmd_scale,
+            (q[idx] - DEFAULT_DOF_POS) * OBS_SCALES["dof_pos"], qd[idx] * OBS_SCALES["dof_vel"],
+            self.last_actions[idx] * OBS_SCALES["actions"]], axis=1)
+        if self.obs_noise:
+            for r, i in enumerate(idx):
+                obs[r] += self.rngs[i].uniform(-1.0, 1.0, OBS_DIM) * self._noise_vec
+        return obs
+
+    def amp_obs(self) -> np.ndarray:
+        return np.concatenate([self.sim.qpos[:, self.lay.qpos_adr], self.sim.qvel[:, self.lay.dof_adr]],
+                              axis=1).astype(np.float32)
+
+    # ---- the step
+    def step(self, actions):
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.n, 12):
+            raise _err(f"actions must have shape ({self.n}, 12), got {a.shape}")
+        a = np.clip(np.nan_to_num(a, nan=0.0), -ACTION_CLIP, ACTION_CLIP)
+        targets = DEFAULT_DOF_POS + ACTION_SCALE * a
+        sens = self.sim.step(to_actuator_order(targets))
+        self.last_actions[:] = a
+        self.episode_step += 1
+
+        # energy, EnergyMeter's formula vectorised over envs and substeps
+        frc = sens[:, :, self.lay.s_frc]
+        vel = sens[:, :, self.lay.s_vel]
+        w = self.energy_weights  # one weight per actuator, actuator order (as EnergyMeter)
+        e_abs = (np.abs(frc) @ w).mean(axis=1)
+        e_mech = (np.abs(frc * vel) @ w).mean(axis=1)
+        tau_sq = (frc * frc).sum(axis=2).mean(axis=1)
+
+        rot, lin_b, ang_b, grav_b = self._base_quantities()
+        roll, pitch = roll_pitch(self.sim.qpos[:, 3:7])
+        height = self.sim.qpos[:, 2]
+
+        # feet contact and air time (legged_gym's filtered first-contact rule)
+        contact = (sens[:, :, self.lay.s_touch] > CONTACT_FORCE_MIN).any(axis=1)
+        contact_filt = contact | self.last_contact
+        self.last_contact = contact
+        first_contact = (self.air_time > 0.0) & contact_filt
+        self.air_time += DT
+        cmd = self.commands
+        moving = np.hypot(cmd[:, 0], cmd[:, 1]) > AIR_TIME_COMMAND_MIN
+        air = ((self.air_time - AIR_TIME_THRESHOLD) * first_contact).sum(axis=1) * moving
+        self.air_time *= ~contact_filt
+
+        terms = {
+            "lin_vel_xy": np.exp(-((cmd[:, :2] - lin_b[:, :2]) ** 2).sum(axis=1) / TRACKING_SIGMA),
+            "ang_vel_yaw": np.exp(-((cmd[:, 2] - ang_b[:, 2]) ** 2) / TRACKING_SIGMA),
+            "feet_air_time": air,
+            "lin_vel_z": lin_b[:, 2] ** 2,
+            "ang_vel_xy": (ang_b[:, :2] ** 2).sum(axis=1),
+            "orientation": roll ** 2 + pitch ** 2,
+            "torque": tau_sq,
+        }
+        terms = {k: v * (REWARD_WEIGHTS[k] * DT) for k, v in terms.items()}
+        reward = sum(terms[k] for k in TASK_REWARD_TERMS)
+
+        base_contact = (sens[:, :, self.lay.s_base] > 0.5).any(axis=1)
+        terminated = base_contact | (np.abs(roll) > MAX_ROLL) | (np.abs(pitch) > MAX_PITCH) | \
+            (height < MIN_BASE_HEIGHT)
+        truncated = (self.episode_step >= MAX_EPISODE_STEPS) & ~terminated
+
+        energy = e_abs if self.energy_mode == "abs_torque" else e_mech
+        self.ep_return += reward
+        self.ep_energy += energy
+        amp = self.amp_obs()
+
+        # command resampling and pushes for the envs that go on
+        alive = ~(terminated | truncated)
+        for i in np.flatnonzero(alive & (self.episode_step % COMMAND_RESAMPLE_STEPS == 0)):
+            self.commands[i] = self._sample_command(i)
+        if self.domain_randomization:
+            for i in np.flatnonzero(alive & (self.episode_step % PUSH_STEPS == 0)):
+                qv = self.sim.qvel[i].copy()
+                qv[0:2] = self.rngs[i].uniform(-PUSH_VEL, PUSH_VEL, 2)
+                self.sim.set_qvel(i, qv)
+
+        info = {
+            "reward_terms": terms,
+            "energy": energy, "energy_abs_torque": e_abs, "energy_mech_power": e_mech,
+            "amp_obs": amp, "command": self.commands.copy(),
+            "base_contact": base_contact,
+        }
+        return reward, terminated, truncated, info
+
+
+# ------------------------------------------------------------------ batched env (the PPO contract)
+class Go2VecEnv:
+    """N Go2 SaW envs stepped together, auto-reset (see the module docstring for the task).
+
+    Contract additions: ``backend`` ("rollout" default, or "loop") and ``num_threads``
+    (rollout threads, default min(cpu count, N)); ``info["command"]`` (N, 3) and
+    ``info["base_contact"]`` (N,); ``commands`` attribute; ``reward_weights``, ``reward_dt_scale``
+    (= dt, already applied to every term), ``action_clip``, ``max_episode_steps``.
+    """
+
+    def __init__(self, num_envs: int = 1, seed: int | None = 0, energy: str = "abs_torque",
+                 fixed_command=None, domain_randomization: bool = True, obs_noise: bool = True,
+                 energy_weights=None, backend: str = "rollout", num_threads: int | None = None):
+        self._task = _SaWTask(num_envs, seed, energy, energy_weights, fixed_command, domain_randomization,
+                              obs_noise, backend, num_threads)
+        self.num_envs = self._task.n
+        self.obs_dim = OBS_DIM
+        self.act_dim = ACT_DIM
+        self.amp_obs_dim = AMP_OBS_DIM
+        self.dt = DT
+        self.sim_dt = SIM_DT
+        self.decimation = DECIMATION
+        self.kp = KP
+        self.kd = KD
+        self.action_scale = ACTION_SCALE
+        self.action_clip = ACTION_CLIP
+        self.default_dof_pos = DEFAULT_DOF_POS.copy()
+        self.torque_limits = TORQUE_LIMITS.copy()
+        self.obs_scales = dict(OBS_SCALES)
+        self.reward_weights = dict(REWARD_WEIGHTS)
+        self.reward_dt_scale = DT
+        self.max_episode_steps = MAX_EPISODE_STEPS
+        self.joint_names = JOINT_NAMES
+        self.energy = self._task.energy_mode
+
+    @property
+    def commands(self) -> np.ndarray:
+        return self._task.commands
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Reset every env (``seed`` reseeds env i with ``seed + i``); returns (N, 48) float32."""
+        if seed is not None:
+            self._task.seed(seed)
+        for i in range(self.num_envs):
+            self._task.reset_env(i)
+        return self._task.observe().astype(np.float32)
+
+    def step(self, actions):
+        t = self._task
+        actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, ACT_DIM)
+        reward, terminated, truncated, info = t.step(actions)
+        obs = t.observe()
+        done = terminated | truncated
+        info["_episode"] = done.copy()
+        info["episode"] = {"r": np.where(done, t.ep_return, 0.0), "l": np.where(done, t.episode_step, 0),
+                           "e": np.where(done, t.ep_energy, 0.0)}
+        final = np.zeros_like(obs, dtype=np.float32)
+        idx = np.flatnonzero(done)
+        if idx.size:
+            final[idx] = obs[idx]
+            for i in idx:
+                t.reset_env(i)
+            obs[idx] = t.observe(idx)
+        info["final_obs"] = final
+        return obs.astype(np.float32), reward, terminated, truncated, info
+
+    def amp_obs(self) -> np.ndarray:
+        """(N, 24) joint positions + velocities (qpos order) of the current states."""
+        return self._task.amp_obs()
+
+    def base_pos(self) -> np.ndarray:
+        return self._task.sim.qpos[:, 0:3].copy()
+
+    def base_lin_vel(self) -> np.ndarray:
+        """World-frame base linear velocity (N, 3)."""
+        return self._task.sim.qvel[:, 0:3].copy()
+
+    def set_command(self, cmd) -> None:
+        """Set the command (N, 3) or (3,) of every env now; with ``fixed_command`` it stays fixed
+        (also across resets), otherwise resampling overwrites it at the next resample/reset."""
+        c = np.broadcast_to(np.asarray(cmd, dtype=np.float64), (self.num_envs, 3)).copy()
+        self._task.commands[:] = c
+        if self._task.fixed_command is not None:
+            if not np.all(c == c[0]):
+                self._task.fixed_command = None  # per-env commands: keep them until resampled
+            else:
+                self._task.fixed_command = c[0].copy()
+
+    def close(self) -> None:
+        self._task.sim.close()
+
+
+# ------------------------------------------------------------------ single env (gymnasium)
+class Go2SaWEnv(gym.Env):
+    """One Go2 SaW env (the ``go2-saw`` id). Same dynamics and random streams as env 0 of a
+    :class:`Go2VecEnv` with the same seed; energy read by an :class:`EnergyMeter` per substep."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / DT))}
+
+    def __init__(self, seed: int | None = 0, energy: str = "abs_torque", energy_weights=None,
+                 fixed_command=None, domain_randomization: bool = True, obs_noise: bool = True,
+                 render_mode: str | None = None, render_size: tuple[int, int] = (240, 320)):
+        if render_mode not in (None, "rgb_array"):
+            raise _err(f"unknown render_mode {render_mode!r}; valid choices: None, rgb_array")
+        self.meter = EnergyMeter(12, energy, check_energy_weights(energy_weights, 12))
+        self._task = _SaWTask(1, seed, energy, energy_weights, fixed_command, domain_randomization,
+                              obs_noise, "loop", None, meters=[self.meter])
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.action_space = gym.spaces.Box(-ACTION_CLIP, ACTION_CLIP, (ACT_DIM,), np.float32)
+        self.render_mode = render_mode
+        self._render_size = render_size
+        self._renderer = None
+        self._seed = seed
+        self._needs_reset = True
+        self.spec_id = "go2-saw"
+        self.dt = DT
+        self.kp, self.kd, self.action_scale = KP, KD, ACTION_SCALE
+        self.default_dof_pos = DEFAULT_DOF_POS.copy()
+        self.torque_limits = TORQUE_LIMITS.copy()
+        self.obs_scales = dict(OBS_SCALES)
+
+    @property
+    def sim(self) -> Go2Sim:
+        return self._task.sim
+
+    @property
+    def command(self) -> np.ndarray:
+        return self._task.commands[0].copy()
+
+    def set_command(self, cmd) -> None:
+        c = np.asarray(cmd, dtype=np.float64).reshape(3)
+        self._task.commands[0] = c
+        if self._task.fixed_command is not None:
+            self._task.fixed_command = c.copy()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None and self._seed is not None:
+            seed, self._seed = self._seed, None  # the constructor's seed governs the first episode
+        super().reset(seed=seed)
+        if seed is not None:
+            self._task.seed(seed)
+        self._task.reset_env(0)
+        self.meter.reset()
+        self._needs_reset = False
+        return self._task.observe()[0].astype(np.float32), {"command": self.command}
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step() (and after an episode ends)")
+        self.meter.reset()
+        a = np.asarray(action, dtype=np.float64).reshape(1, ACT_DIM)
+        reward, terminated, truncated, tinfo = self._task.step(a)
+        obs = self._task.observe()[0].astype(np.float32)
+        info = self.meter.read()
+        info["reward_terms"] = {k: float(v[0]) for k, v in tinfo["reward_terms"].items()}
+        info["amp_obs"] = tinfo["amp_obs"][0]
+        info["command"] = tinfo["command"][0]
+        info["base_contact"] = bool(tinfo["base_contact"][0])
+        term, trunc = bool(terminated[0]), bool(truncated[0])
+        self._needs_reset = term or trunc
+        return obs, float(reward[0]), term, trunc, info
+
+    def render(self):
+        if self._renderer is None:
+            h, w = self._render_size
+            self._renderer = mujoco.Renderer(self.sim.model(0), height=h, width=w)
+        d = self.sim.data(0)
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+        cam.trackbodyid = 1
+        cam.distance, cam.azimuth, cam.elevation = 1.2, 135.0, -20.0
+        self._renderer.update_scene(d, camera=cam)
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.sim.close()
+
+
+def make(task: str = "saw", seed: int | None = 0, energy: str = "abs_torque", energy_weights=None,
+         fixed_command=None, domain_randomization: bool = True, obs_noise: bool = True,
+         render_mode: str | None = None, **kwargs) -> Go2SaWEnv:
+    """Build the single Go2 env of ``task`` (only ``"saw"``)."""
+    if task not in TASKS:
+        raise _err(f"unknown go2 task {task!r}; valid choices: {', '.join(TASKS)}")
+    try:
+        return Go2SaWEnv(seed=seed, energy=energy, energy_weights=energy_weights, fixed_command=fixed_command,
+                         domain_randomization=domain_randomization, obs_noise=obs_noise,
+                         render_mode=render_mode, **kwargs)
+    except TypeError as e:
+        raise _err(f"bad option for go2-{task}: {e}") from None
+
+
+# ------------------------------------------------------------------ AMP demonstrations
+class Go2Demos:
+    """Demonstration frames for the AMP discriminator.
+
+    ``frames`` (T, 24) float32 (12 q + 12 qd, qpos order), ``rate`` (Hz), ``joint_order``,
+    ``segments`` (list of (start, stop) frame ranges of contiguous clips), ``meta`` (dict).
+    """
+
+    def __init__(self, frames, rate, joint_order, segments, meta):
+        self.frames = np.asarray(frames, dtype=np.float32)
+        self.rate = int(rate)
+        self.joint_order = tuple(joint_order)
+        self.segments = [(int(a), int(b)) for a, b in segments]
+        self.meta = dict(meta)
+        # indices t with (t, t+1) inside one clip
+        self._pair_idx = np.concatenate([np.arange(a, b - 1) for a, b in self.segments])
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def sample_pairs(self, n: int, rng: np.random.Generator | None = None):
+        """``n`` random transitions (s, s_next), each (n, 24) float32, never across clips."""
+        rng = np.random.default_rng() if rng is None else rng
+        t = self._pair_idx[rng.integers(0, len(self._pair_idx), size=int(n))]
+        return self.frames[t], self.frames[t + 1]
+
+    def windows(self, length: int = 10) -> np.ndarray:
+        """All sliding windows of ``length`` frames (0.2 s at 50 Hz by default): (W, length, 24)."""
+        out = [np.lib.stride_tricks.sliding_window_view(self.frames[a:b], length, axis=0).transpose(0, 2, 1)
+               for a, b in self.segments if b - a >= length]
+        return np.concatenate(out).astype(np.float32)
+
+
+def load_demos(path=None) -> Go2Demos:
+    """Load the shipped demonstration set (``envs/assets/go2/go2_demos.npz``) or ``path``."""
+    p = Path(path) if path is not None else DEMO_PATH
+    if not p.exists():
+        raise FileNotFoundError(f"no Go2 demo file at {p}; make one with `python scripts/make_go2_demos.py`")
+    import json
+    with np.load(p, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        return Go2Demos(z["frames"], int(z["rate"]), [str(s) for s in z["joint_order"]],
+                        z["segments"].tolist(), meta)
