@@ -180,6 +180,12 @@ def test_observation_layout_and_scales():
     v_b = np.array([c * qvel[0] + sn * qvel[1], -sn * qvel[0] + c * qvel[1], qvel[2]])
     np.testing.assert_allclose(obs[s["lin_vel"]], 2.0 * v_b, atol=1e-12)
     np.testing.assert_allclose(obs[s["ang_vel"]], 0.25 * qvel[3:6], atol=1e-12)
+    # ... and both equal MuJoCo's own base-frame velocity of the base body
+    d = task.sim.datas[0]
+    vel6 = np.zeros(6)
+    mujoco.mj_objectVelocity(task.sim.model(0), d, mujoco.mjtObj.mjOBJ_XBODY, 1, vel6, 1)
+    np.testing.assert_allclose(obs[s["lin_vel"]], 2.0 * vel6[3:], atol=1e-9)
+    np.testing.assert_allclose(obs[s["ang_vel"]], 0.25 * vel6[:3], atol=1e-9)
     np.testing.assert_allclose(obs[s["gravity"]], [0, 0, -1], atol=1e-12)
     np.testing.assert_allclose(obs[s["commands"]], [0.8, -0.6, 0.2], atol=1e-12)
     np.testing.assert_allclose(obs[s["dof_pos"]], q - go2.DEFAULT_DOF_POS, atol=1e-12)
