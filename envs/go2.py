@@ -294,7 +294,9 @@ class Go2Sim:
             nth = num_threads if num_threads is not None else min(os.cpu_count() or 1, self.n)
             self.num_threads = max(1, min(int(nth), self.n))
             self.datas = [mujoco.MjData(m) for _ in range(self.num_threads)]
-            self._pool = mj_rollout.Rollout(nthread=self.num_threads) if self.num_threads > 1 else None
+            self._pool = mj_rollout.Rollout(nthread=self.num_threads if self.num_threads > 1 else 0)
+        self._model_list = [m] * self.n
+        self.version = 0  # bumped on every state change (observation caches key on it)
         # state vector layout: [time, qpos, qvel, act(0)]
         self._qpos_sl = slice(1, 1 + self.nq)
         self._qvel_sl = slice(1 + self.nq, 1 + self.nq + self.nv)
@@ -306,6 +308,7 @@ class Go2Sim:
     def use_per_env_models(self) -> None:
         if not self._per_env_models:
             self.models = [copy.deepcopy(self.base_model) for _ in range(self.n)]
+            self._model_list = self.models
             self._per_env_models = True
 
     def set_const(self, i: int) -> None:
@@ -321,6 +324,7 @@ class Go2Sim:
         return self.state[:, self._qvel_sl]
 
     def set_state(self, i: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        self.version += 1
         self.state[i] = 0.0
         self.state[i, self._qpos_sl] = qpos
         self.state[i, self._qvel_sl] = qvel
@@ -331,6 +335,7 @@ class Go2Sim:
             mujoco.mj_forward(self.model(i), d)
 
     def set_qvel(self, i: int, qvel: np.ndarray) -> None:
+        self.version += 1
         self.state[i, self._qvel_sl] = qvel
         if self.backend == "loop":
             self.datas[i].qvel[:] = qvel
@@ -338,6 +343,7 @@ class Go2Sim:
     # ---- stepping
     def step(self, ctrl: np.ndarray) -> np.ndarray:
         """One policy step with PD targets ``ctrl`` (N, 12, actuator order); returns sensors (N, 4, ns)."""
+        self.version += 1
         if self.backend == "loop":
             sens = self._sens
             for i, d in enumerate(self.datas):
@@ -353,13 +359,11 @@ class Go2Sim:
                 mujoco.mj_getState(m, d, self.state[i], _SIG)
             return sens
         self._ctrl[:] = ctrl[:, None, :]
-        model = self.models if self._per_env_models else self.base_model
-        if self._pool is not None:
-            self._pool.rollout(model, self.datas, self.state, self._ctrl, skip_checks=False,
-                               state=self._states_out, sensordata=self._sens)
-        else:
-            mj_rollout.rollout(model, self.datas[0], self.state, self._ctrl,
-                                   state=self._states_out, sensordata=self._sens)
+        # shapes and dtypes are fixed at construction, so the wrapper's checks are skipped
+        self._pool.rollout(self._model_list, self.datas, self.state, self._ctrl,
+                           control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True,
+                           nstep=DECIMATION, initial_warmstart=None, state=self._states_out,
+                           sensordata=self._sens, chunk_size=max(1, self.n // (self.num_threads * 10)))
         self.state[:] = self._states_out[:, -1]
         return self._sens
 
@@ -425,6 +429,7 @@ class _SaWTask:
             np.full(12, OBS_NOISE["dof_vel"] * OBS_SCALES["dof_vel"]),
             np.zeros(12)])
         self._cmd_scale = np.asarray(OBS_SCALES["commands"])
+        self._bq, self._bq_version = None, -1
 
     def seed(self, seed) -> None:
         base = 0 if seed is None else int(seed)
@@ -480,12 +485,15 @@ class _SaWTask:
 
     # ---- observation pieces
     def _base_quantities(self):
+        if self._bq_version == self.sim.version:
+            return self._bq
         qpos, qvel = self.sim.qpos, self.sim.qvel
         rot = quat_to_mat(qpos[:, 3:7])
         lin_b = np.einsum("nji,nj->ni", rot, qvel[:, 0:3])   # R^T v
         ang_b = qvel[:, 3:6]                                  # free joint: body frame already
         grav_b = -rot[:, 2, :]                                # R^T (0, 0, -1)
-        return rot, lin_b, ang_b, grav_b
+        self._bq, self._bq_version = (rot, lin_b, ang_b, grav_b), self.sim.version
+        return self._bq
 
     def observe(self, idx=None) -> np.ndarray:
         """Observations (len(idx), 48) float64 of envs ``idx`` (all if None), with noise."""
