@@ -22,7 +22,7 @@
 
   <default>
     <default class="go2">
-      <geom friction="0.6" margin="0.001" condim="1" group="3" rgba="0.25 0.25 0.3 1"/>
+      <geom friction="0.6" margin="0.001" condim="1" rgba="0.35 0.35 0.4 1"/>
       <joint axis="0 1 0" damping="2" armature="0.01" frictionloss="0.2"/>
       <motor ctrlrange="-23.7 23.7"/>
       <default class="abduction">
