@@ -594,7 +594,8 @@ class _SaWTask:
 class Go2VecEnv:
     """N Go2 SaW envs stepped together, auto-reset (see the module docstring for the task).
 
-    Contract additions: ``backend`` ("rollout" default, or "loop") and ``num_threads``
+    Contract additions: ``energy_weights`` (per actuator, as :func:`envs.make_env`),
+    ``backend`` ("rollout" default, or "loop") and ``num_threads``
     (rollout threads, default min(cpu count, N)); ``info["command"]`` (N, 3) and
     ``info["base_contact"]`` (N,); ``commands`` attribute; ``reward_weights``, ``reward_dt_scale``
     (= dt, already applied to every term), ``action_clip``, ``max_episode_steps``.

@@ -17,7 +17,8 @@ acts like a policy would: each 50 Hz step it sends the target ``q_ref + K_FB (q_
 measured joint angles ``q``. The reached joint positions and velocities are recorded at 50 Hz, so
 the frames are physically consistent and reachable by a policy with the task's action space.
 Standing = the default pose held the same way. Walking clips start from standing and ramp the step
-length up over the first second.
+length up over the first second; one clip ramps back down to standing. Turning: each stance foot
+moves against ``v + wz x r`` (``r`` its position from the base centre).
 """
 
 from __future__ import annotations
@@ -43,11 +44,16 @@ K_FB = 3.0            # joint-space feedback of the replay (target = q_ref + K_F
 K_SPEED = 3.0         # 1/s, integrator on the speed error that lengthens/shortens the steps
 RAMP = 1.0            # s, step length ramp-up at the start of a walking clip
 SIDE = np.array([1.0, -1.0, 1.0, -1.0])          # FL, FR, RL, RR: left legs +y
+HIP_XY = np.array([[0.1934, 0.0465], [0.1934, -0.0465], [-0.1934, 0.0465], [-0.1934, -0.0465]])  # in the base
 PHASE = np.array([0.0, 0.5, 0.5, 0.0])           # FL+RR together, FR+RL half a cycle later
-#: (name, (vx, vy, wz)) clips; standing first
-CLIPS = (("stand", (0.0, 0.0, 0.0)), ("walk_0.50", (0.5, 0.0, 0.0)), ("walk_0.25", (0.25, 0.0, 0.0)),
-         ("walk_0.75", (0.75, 0.0, 0.0)), ("walk_back_0.30", (-0.3, 0.0, 0.0)),
-         ("walk_left_0.30", (0.0, 0.3, 0.0)), ("walk_right_0.30", (0.0, -0.3, 0.0)))
+#: (name, (vx, vy, wz), stop_at) clips: standing, walking at several speeds and directions, turning,
+#: and walking that comes back to standing at ``stop_at`` seconds
+CLIPS = (("stand", (0.0, 0.0, 0.0), None),
+         ("walk_0.50", (0.5, 0.0, 0.0), None), ("walk_0.25", (0.25, 0.0, 0.0), None),
+         ("walk_0.75", (0.75, 0.0, 0.0), None), ("walk_back_0.30", (-0.3, 0.0, 0.0), None),
+         ("walk_left_0.30", (0.0, 0.3, 0.0), None), ("walk_right_0.30", (0.0, -0.3, 0.0), None),
+         ("turn_left_0.50", (0.0, 0.0, 0.5), None), ("turn_right_0.50", (0.0, 0.0, -0.5), None),
+         ("walk_0.50_turn_0.30", (0.5, 0.0, 0.3), None), ("walk_0.50_then_stand", (0.5, 0.0, 0.0), 4.0))
 
 
 # ------------------------------------------------------------------ leg kinematics (hip frame)
@@ -80,18 +86,22 @@ NEUTRAL = np.stack([leg_fk(go2.DEFAULT_DOF_POS[3 * k:3 * k + 3], SIDE[k]) for k 
 
 
 def foot_targets(t: float, cmd, amp: float) -> np.ndarray:
-    """Foot positions (4, 3) in the hip frames at time ``t`` for command (vx, vy, wz), amplitude ``amp``."""
-    vx, vy, _ = cmd
+    """Foot positions (4, 3) in the hip frames at time ``t`` for command (vx, vy, wz), amplitude ``amp``.
+
+    During stance a foot moves against the base motion, ``-(v + wz x r)`` with ``r`` its nominal
+    position from the base centre, for the stance time; the swing brings it forward again."""
+    vx, vy, wz = cmd
     t_stance = DUTY * PERIOD
-    step = amp * np.array([vx, vy]) * t_stance          # distance the foot travels back during stance
     feet = NEUTRAL.copy()
     for k in range(4):
+        r = HIP_XY[k] + NEUTRAL[k, :2]
+        step = amp * np.array([vx - wz * r[1], vy + wz * r[0]]) * t_stance   # travel during stance
         s = ((t / PERIOD) + PHASE[k]) % 1.0
         if s < DUTY:                                     # stance: +step/2 -> -step/2
             f = s / DUTY
             xy = step * (0.5 - f)
             dz = 0.0
-        else:                                            # swing: -step/2 -> +step/2 (+ Raibert correction)
+        else:                                            # swing: -step/2 -> +step/2, lifted
             f = (s - DUTY) / (1.0 - DUTY)
             g = f - np.sin(2 * np.pi * f) / (2 * np.pi)  # smooth 0 -> 1, zero velocity at both ends
             xy = step * (g - 0.5)
@@ -108,25 +118,30 @@ def joint_targets(feet: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ replay through the task's PD
-def replay(cmd, seconds: float, seed: int = 0, env=None):
-    """Replay the generator for ``cmd`` in the SaW env; returns (frames (T, 24), base xy velocities (T, 2),
+def replay(cmd, seconds: float, seed: int = 0, env=None, stop_at: float | None = None):
+    """Replay the generator for ``cmd`` in the SaW env (from standing; with ``stop_at``, back to
+    standing from that time on); returns (frames (T, 24), base-frame velocities (T, 3) = vx, vy, wz,
     terminated flag, reward terms summed over the clip)."""
+    cmd = np.asarray(cmd, dtype=np.float64)
     env = env or go2.make("saw", seed=seed, fixed_command=cmd, domain_randomization=False, obs_noise=False)
     env.reset(seed=seed)
-    walking = bool(np.hypot(cmd[0], cmd[1]) > 0)
+    walking = bool(np.any(cmd != 0))
     frames, vels = [], []
     terms_sum: dict = {}
     n = int(round(seconds / go2.DT))
-    corr = np.zeros(2)
+    corr = np.zeros(3)
     terminated = False
     q = env.unwrapped._task.amp_obs()[0, :12].astype(np.float64)
     for i in range(n):
         t = i * go2.DT
-        if walking:
-            amp = min(1.0, t / RAMP)
-            q_ref = joint_targets(foot_targets(t, (cmd[0] + corr[0], cmd[1] + corr[1], cmd[2]), amp))
+        stop = 1.0 if stop_at is None else float(np.clip(1.0 - (t - stop_at) / RAMP, 0.0, 1.0))
+        if walking and stop > 0:
+            amp = min(1.0, t / RAMP) * stop
+            q_ref = joint_targets(foot_targets(t, (cmd + corr) * stop, amp))
         else:
             q_ref = go2.DEFAULT_DOF_POS
+        if stop_at is not None:
+            env.unwrapped.set_command(cmd * stop)
         target = q_ref + K_FB * (q_ref - q)
         action = (target - go2.DEFAULT_DOF_POS) / go2.ACTION_SCALE
         _, _, term, trunc, info = env.step(action)
@@ -134,12 +149,12 @@ def replay(cmd, seconds: float, seed: int = 0, env=None):
         q = info["amp_obs"][:12].astype(np.float64)
         sim = env.unwrapped.sim
         rot = go2.quat_to_mat(sim.qpos[:, 3:7])[0]
-        v_b = rot.T @ sim.qvel[0, :3]
-        vels.append(v_b[:2])
-        if walking:
-            corr = np.clip(corr + K_SPEED * (np.asarray(cmd[:2]) - v_b[:2]) * go2.DT, -1.0, 1.0)
-        for k, v in info["reward_terms"].items():
-            terms_sum[k] = terms_sum.get(k, 0.0) + v
+        v = np.array([*(rot.T @ sim.qvel[0, :3])[:2], sim.qvel[0, 5]])
+        vels.append(v)
+        if walking and stop == 1.0:
+            corr = np.clip(corr + K_SPEED * (cmd - v) * go2.DT, -1.0, 1.0)
+        for k, val in info["reward_terms"].items():
+            terms_sum[k] = terms_sum.get(k, 0.0) + val
         if term or trunc:
             terminated = bool(term)
             break
@@ -155,18 +170,20 @@ def main(argv=None):
 
     frames, segments, clips = [], [], []
     start = 0
-    for name, cmd in CLIPS:
-        f, v, term, _ = replay(cmd, args.seconds, seed=args.seed)
+    for name, cmd, stop_at in CLIPS:
+        f, v, term, _ = replay(cmd, args.seconds, seed=args.seed, stop_at=stop_at)
         if term:
             raise RuntimeError(f"clip {name}: the robot fell during the replay")
         settle = int(round(RAMP / go2.DT)) + 25          # speed after the ramp and half a second
         vmean = v[settle:].mean(axis=0) if len(v) > settle else v.mean(axis=0)
         frames.append(f)
         segments.append((start, start + len(f)))
-        clips.append({"name": name, "command": list(cmd), "frames": len(f),
-                      "mean_base_vel_xy": [round(float(x), 4) for x in vmean]})
+        if stop_at is not None:
+            vmean = v[settle:int(stop_at / go2.DT)].mean(axis=0)
+        clips.append({"name": name, "command": list(cmd), "stop_at_s": stop_at, "frames": len(f),
+                      "mean_base_vel_xy_yaw": [round(float(x), 4) for x in vmean]})
         start += len(f)
-        print(f"{name:16s} cmd={cmd} frames={len(f)} mean v_xy after ramp={vmean.round(3)}")
+        print(f"{name:22s} cmd={cmd} frames={len(f)} mean (vx, vy, wz) after ramp={vmean.round(3)}")
     frames = np.concatenate(frames)
     meta = {
         "rate": 50, "joint_order": list(go2.JOINT_NAMES), "layout": "12 joint positions (rad) + 12 joint velocities (rad/s)",
@@ -174,7 +191,7 @@ def main(argv=None):
                 "%.2f m, speed integrator %.1f 1/s, analytic IK hip offset %.4f thigh %.3f calf %.3f) replayed through "
                 "the go2-saw PD controller (Kp %g, Kd %g, action scale %g, sim dt %g x %d) in MuJoCo with 50 Hz "
                 "targets q_ref + %.1f (q_ref - q), domain randomisation and noise off; standing = default pose held "
-                "the same way") % (PERIOD, DUTY, CLEARANCE, K_SPEED, HIP_OFFSET, THIGH, CALF, go2.KP, go2.KD,
+                "the same way; clips: see 'clips'") % (PERIOD, DUTY, CLEARANCE, K_SPEED, HIP_OFFSET, THIGH, CALF, go2.KP, go2.KD,
                                    go2.ACTION_SCALE, go2.SIM_DT, go2.DECIMATION, K_FB),
         "script": "scripts/make_go2_demos.py", "seed": args.seed, "seconds_per_clip": args.seconds,
         "clips": clips,
