@@ -584,7 +584,7 @@ class _SaWTask:
         info = {
             "reward_terms": terms,
             "energy": energy, "energy_abs_torque": e_abs, "energy_mech_power": e_mech,
-            "amp_obs": amp, "command": self.commands.copy(),
+            "amp_obs": amp, "command": self.commands.copy(), "torque_sq": tau_sq,
             "base_contact": base_contact,
         }
         return reward, terminated, truncated, info
@@ -594,11 +594,13 @@ class _SaWTask:
 class Go2VecEnv:
     """N Go2 SaW envs stepped together, auto-reset (see the module docstring for the task).
 
-    Contract additions: ``energy_weights`` (per actuator, as :func:`envs.make_env`),
-    ``backend`` ("rollout" default, or "loop") and ``num_threads``
-    (rollout threads, default min(cpu count, N)); ``info["command"]`` (N, 3) and
-    ``info["base_contact"]`` (N,); ``commands`` attribute; ``reward_weights``, ``reward_dt_scale``
-    (= dt, already applied to every term), ``action_clip``, ``max_episode_steps``.
+    Contract additions: ``energy_weights`` (per actuator, as :func:`envs.make_env`), ``backend``
+    ("rollout" default, or "loop") and ``num_threads`` (rollout threads, default
+    min(cpu count, N)); ``info["command"]`` (N, 3), ``info["base_contact"]`` (N,) and
+    ``info["torque_sq"]`` (N,) (unweighted sum tau^2, mean over the substeps, so that
+    ``reward_terms["torque"] = -0.0002 * dt * torque_sq``); attributes ``commands``,
+    ``reward_weights``, ``reward_dt_scale`` (= dt, already applied to every term), ``action_clip``,
+    ``max_episode_steps``, ``joint_names``; ``reset(seed=None)`` reseeds env i with seed + i.
     """
 
     def __init__(self, num_envs: int = 1, seed: int | None = 0, energy: str = "abs_torque",
@@ -749,6 +751,7 @@ class Go2SaWEnv(gym.Env):
         info["amp_obs"] = tinfo["amp_obs"][0]
         info["command"] = tinfo["command"][0]
         info["base_contact"] = bool(tinfo["base_contact"][0])
+        info["torque_sq"] = float(tinfo["torque_sq"][0])
         term, trunc = bool(terminated[0]), bool(truncated[0])
         self._needs_reset = term or trunc
         return obs, float(reward[0]), term, trunc, info

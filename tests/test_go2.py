@@ -407,6 +407,7 @@ def test_reward_terms_values():
     assert t["orientation"] == pytest.approx(-2.5 * dt * (roll[0] ** 2 + pitch[0] ** 2))
     frc = venv._task.sim._sens[0, :, venv._task.lay.s_frc]
     assert t["torque"] == pytest.approx(-0.0002 * dt * (frc ** 2).sum(axis=1).mean())
+    assert t["torque"] == pytest.approx(-0.0002 * dt * info["torque_sq"][0])
     venv.close()
 
 
