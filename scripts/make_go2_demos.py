@@ -5,7 +5,9 @@
 
 Reference motion: diagonal leg pairs (FL+RR, FR+RL) in antiphase (trot), gait period 0.35 s,
 duty factor 0.5; each foot follows, in its hip frame, a straight stance line against the walking
-direction and a swing arc with clearance 0.08 m (smooth cycloid-like profile); the step length is
+direction and a swing arc (smooth cycloid-like profile) 0.12 m high in the reference, which the
+soft PD turns into a realised swing clearance of about 0.08 m above the floor (recorded per clip
+in the metadata, tested); the step length is
 the commanded speed (plus a slow speed integrator, ``K_SPEED``, so that the replay reaches the
 commanded speed) times the stance time; analytic leg IK with the Go2 link lengths (hip offset
 0.0955, thigh 0.213, calf 0.213) turns foot positions into reference joint angles ``q_ref``.
@@ -39,7 +41,7 @@ THIGH = 0.213
 CALF = 0.213
 PERIOD = 0.35         # s, one gait cycle (about 2.9 Hz)
 DUTY = 0.5
-CLEARANCE = 0.08      # m, swing height
+CLEARANCE = 0.12      # m, swing height of the reference; the PD lags it: realised foot clearance ~0.08 m
 K_FB = 3.0            # joint-space feedback of the replay (target = q_ref + K_FB (q_ref - q))
 K_SPEED = 3.0         # 1/s, integrator on the speed error that lengthens/shortens the steps
 RAMP = 1.0            # s, step length ramp-up at the start of a walking clip
@@ -121,13 +123,14 @@ def joint_targets(feet: np.ndarray) -> np.ndarray:
 def replay(cmd, seconds: float, seed: int = 0, env=None, stop_at: float | None = None):
     """Replay the generator for ``cmd`` in the SaW env (from standing; with ``stop_at``, back to
     standing from that time on); returns (frames (T, 24), base-frame velocities (T, 3) = vx, vy, wz,
-    terminated flag, reward terms summed over the clip)."""
+    terminated flag, reward terms summed over the clip, foot sphere bottom heights (T, 4))."""
     cmd = np.asarray(cmd, dtype=np.float64)
     env = env or go2.make("saw", seed=seed, fixed_command=cmd, domain_randomization=False, obs_noise=False)
     env.reset(seed=seed)
     walking = bool(np.any(cmd != 0))
-    frames, vels = [], []
+    frames, vels, feet_z = [], [], []
     terms_sum: dict = {}
+    foot_geoms = env.unwrapped.sim.layout.foot_geoms
     n = int(round(seconds / go2.DT))
     corr = np.zeros(3)
     terminated = False
@@ -151,6 +154,8 @@ def replay(cmd, seconds: float, seed: int = 0, env=None, stop_at: float | None =
         rot = go2.quat_to_mat(sim.qpos[:, 3:7])[0]
         v = np.array([*(rot.T @ sim.qvel[0, :3])[:2], sim.qvel[0, 5]])
         vels.append(v)
+        d = sim.data(0)
+        feet_z.append(d.geom_xpos[foot_geoms, 2] - sim.model(0).geom_size[foot_geoms, 0])
         if walking and stop == 1.0:
             corr = np.clip(corr + K_SPEED * (cmd - v) * go2.DT, -1.0, 1.0)
         for k, val in info["reward_terms"].items():
@@ -158,7 +163,7 @@ def replay(cmd, seconds: float, seed: int = 0, env=None, stop_at: float | None =
         if term or trunc:
             terminated = bool(term)
             break
-    return np.asarray(frames, np.float32), np.asarray(vels), terminated, terms_sum
+    return np.asarray(frames, np.float32), np.asarray(vels), terminated, terms_sum, np.asarray(feet_z)
 
 
 def main(argv=None):
@@ -171,7 +176,7 @@ def main(argv=None):
     frames, segments, clips = [], [], []
     start = 0
     for name, cmd, stop_at in CLIPS:
-        f, v, term, _ = replay(cmd, args.seconds, seed=args.seed, stop_at=stop_at)
+        f, v, term, _, fz = replay(cmd, args.seconds, seed=args.seed, stop_at=stop_at)
         if term:
             raise RuntimeError(f"clip {name}: the robot fell during the replay")
         settle = int(round(RAMP / go2.DT)) + 25          # speed after the ramp and half a second
@@ -181,14 +186,16 @@ def main(argv=None):
         if stop_at is not None:
             vmean = v[settle:int(stop_at / go2.DT)].mean(axis=0)
         clips.append({"name": name, "command": list(cmd), "stop_at_s": stop_at, "frames": len(f),
-                      "mean_base_vel_xy_yaw": [round(float(x), 4) for x in vmean]})
+                      "mean_base_vel_xy_yaw": [round(float(x), 4) for x in vmean],
+                      "foot_clearance_m": round(float(fz[settle:].max(axis=0).mean()), 4)})
         start += len(f)
-        print(f"{name:22s} cmd={cmd} frames={len(f)} mean (vx, vy, wz) after ramp={vmean.round(3)}")
+        print(f"{name:22s} cmd={cmd} frames={len(f)} mean (vx, vy, wz) after ramp={vmean.round(3)} "
+              f"foot clearance {fz[settle:].max(axis=0).mean():.3f} m")
     frames = np.concatenate(frames)
     meta = {
         "rate": 50, "joint_order": list(go2.JOINT_NAMES), "layout": "12 joint positions (rad) + 12 joint velocities (rad/s)",
-        "how": ("trotting-gait generator (diagonal pairs in antiphase, period %.2f s, duty %.2f, swing clearance "
-                "%.2f m, speed integrator %.1f 1/s, analytic IK hip offset %.4f thigh %.3f calf %.3f) replayed through "
+        "how": ("trotting-gait generator (diagonal pairs in antiphase, period %.2f s, duty %.2f, reference swing "
+                "height %.2f m (realised clearance in 'clips'), speed integrator %.1f 1/s, analytic IK hip offset %.4f thigh %.3f calf %.3f) replayed through "
                 "the go2-saw PD controller (Kp %g, Kd %g, action scale %g, sim dt %g x %d) in MuJoCo with 50 Hz "
                 "targets q_ref + %.1f (q_ref - q), domain randomisation and noise off; standing = default pose held "
                 "the same way; clips: see 'clips'") % (PERIOD, DUTY, CLEARANCE, K_SPEED, HIP_OFFSET, THIGH, CALF, go2.KP, go2.KD,

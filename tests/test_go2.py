@@ -464,11 +464,18 @@ def test_demo_data_shape_rate_limits():
 
 def test_demo_replay_walks_at_commanded_speed():
     import make_go2_demos as gen
-    frames, vel, fell, terms = gen.replay((0.5, 0.0, 0.0), seconds=4.0, seed=1)
+    frames, vel, fell, terms, feet_z = gen.replay((0.5, 0.0, 0.0), seconds=4.0, seed=1)
     assert not fell and len(frames) == 200
-    vx = vel[int(gen.RAMP / go2.DT) + 25:, 0].mean()
+    settled = int(gen.RAMP / go2.DT) + 25
+    vx = vel[settled:, 0].mean()
     assert 0.4 < vx < 0.6
-    assert abs(vel[75:, 1].mean()) < 0.1
+    assert abs(vel[settled:, 1].mean()) < 0.1 and abs(vel[settled:, 2].mean()) < 0.1
     assert terms["feet_air_time"] != 0.0  # the feet leave the ground (trot)
-    frames, vel, fell, _ = gen.replay((0.0, 0.0, 0.0), seconds=2.0, seed=1)
-    assert not fell and np.abs(vel[25:]).max() < 0.05
+    # swing clearance about 0.08 m; diagonal pairs in antiphase: FL with RR, FR with RL
+    lift = feet_z[settled:]
+    assert np.all((0.06 < lift.max(axis=0)) & (lift.max(axis=0) < 0.11))
+    up = lift > 0.02
+    assert (up[:, 0] == up[:, 3]).mean() > 0.8 and (up[:, 1] == up[:, 2]).mean() > 0.8
+    assert (up[:, 0] & up[:, 1]).mean() < 0.05
+    frames, vel, fell, _, feet_z = gen.replay((0.0, 0.0, 0.0), seconds=2.0, seed=1)
+    assert not fell and np.abs(vel[25:]).max() < 0.05 and feet_z[25:].max() < 0.005  # settled, feet down
