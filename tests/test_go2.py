@@ -257,6 +257,9 @@ def test_check_env_and_make_env():
     obs, _ = env.reset()
     assert obs.shape == (48,) and obs.dtype == np.float32
     assert env.action_space.shape == (12,)
+    import gymnasium as gym
+    genv = gym.make("pegrad/go2-saw-v0", seed=1)
+    assert genv.reset(seed=1)[0].shape == (48,)
     with pytest.raises(envs.EnvError):
         envs.make_env("go2-run")
     with pytest.raises(envs.EnvError, match="valid choices"):
