@@ -137,6 +137,10 @@ def test_script_end_to_end(tiny_runs, name):
     steps = [st for st, _ in s["losses/qf1_loss"]]
     assert min(steps) >= TINY["learning_starts"] and len(steps) >= 3
     assert all(np.isfinite(v) for _, v in s["losses/qf1_loss"] + s["losses/actor_loss"])
+    # the critics learn: 200 updates cut both TD errors several-fold from the first logged value
+    for tag in ("losses/qf1_loss", "losses/qfe1_loss"):
+        first, last = s[tag][0][1], s[tag][-1][1]
+        assert last < 0.3 * first, (tag, first, last)
     diag = {"sac_pegrad": ["pegrad/cos_gr_ge", "pegrad/norm_gr", "pegrad/norm_ge", "pegrad/norm_ge_perp",
                            "pegrad/rescale_frac"],
             "sac_pcgrad": ["pcgrad/conflict_frac", "pcgrad/cos_gr_ge"], "sac_lambda": []}[name]
