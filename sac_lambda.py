@@ -427,7 +427,7 @@ def assign_flat_grad(params, flat: torch.Tensor) -> None:
     i = 0
     for p in params:
         n = p.numel()
-        p.grad = flat[i:i + n].view_as(p).clone()
+        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
         i += n
 
 

@@ -130,9 +130,10 @@ def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
 
     If ``g_R . g_E < 0``: ``g_E' = g_E - (g_R.g_E / g_R.g_R) g_R``, else ``g_E' = g_E``;
     ``update = g_R + g_E'`` (a sum). Branch-free (``torch.where``, no ``.item()``) so
-    ``torch.compile``/CUDA graphs can capture it; the arithmetic runs in float64
-    on inputs divided by their common max-abs, so huge, tiny or very unequal
-    norms neither overflow nor underflow; the update comes back in the input dtype.
+    ``torch.compile``/CUDA graphs can capture it. The arithmetic runs in float64,
+    whose range holds the squares of any float32 (or bf16) gradient, so huge,
+    tiny or very unequal norms neither overflow nor underflow; the update comes
+    back in the input dtype.
 
     Zero gradients: ``g_R = 0`` means no conflict, so ``update = g_E``; ``g_E = 0``
     gives ``update = g_R``; never NaN.
@@ -140,25 +141,19 @@ def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     ``stats`` (0-dim tensors): ``cos`` (cosine of g_R, g_E), ``conflict`` (1.0 on
     conflict), ``norm_gr``, ``norm_ge``.
     """
-    dtype = g_r.dtype
-    g_r64, g_e64 = g_r.double(), g_e.double()
-    s = torch.maximum(g_r64.abs().max(), g_e64.abs().max()).clamp_min(eps)
-    r, e = g_r64 / s, g_e64 / s
-    n_r = torch.linalg.vector_norm(r)
-    n_e = torch.linalg.vector_norm(e)
-    dot = r @ e
-    u = r / n_r.clamp_min(eps)
-    conflict = dot < 0
-    proj = e - (u @ e) * u
-    proj = proj - (u @ proj) * u  # second Gram-Schmidt pass: orthogonal to float precision
-    update = ((r + torch.where(conflict, proj, e)) * s).to(dtype)
+    r, e = g_r.double(), g_e.double()
+    rr, ee, re = r @ r, e @ e, r @ e
+    conflict = re < 0
+    coef = torch.where(conflict, re / rr.clamp_min(eps), torch.zeros_like(re))
+    update = r + e - coef * r
+    n_r, n_e = rr.sqrt(), ee.sqrt()
     stats = {
-        "cos": dot / (n_r * n_e).clamp_min(eps),
+        "cos": re / (n_r * n_e).clamp_min(eps),
         "conflict": conflict.double(),
-        "norm_gr": n_r * s,
-        "norm_ge": n_e * s,
+        "norm_gr": n_r,
+        "norm_ge": n_e,
     }
-    return update, {k: v.to(dtype) for k, v in stats.items()}
+    return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -476,7 +471,7 @@ def assign_flat_grad(params, flat: torch.Tensor) -> None:
     i = 0
     for p in params:
         n = p.numel()
-        p.grad = flat[i:i + n].view_as(p).clone()
+        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
         i += n
 
 

@@ -140,9 +140,9 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     ``g_E_perp = g_E - (g_R.g_E / g_R.g_R) g_R``; if ``||g_E_perp|| > ||g_R||`` it is
     rescaled to ``||g_R||``; ``update = g_R + g_E_perp``. Branch-free (no ``.item()``,
     no Python ``if`` on values) so ``torch.compile``/CUDA graphs can capture it.
-    The arithmetic runs in float64 on inputs divided by their common max-abs, so
-    huge, tiny or very unequal norms neither overflow nor underflow (the map is
-    positively homogeneous); the update comes back in the input dtype.
+    The arithmetic runs in float64, whose range holds the squares of any float32
+    (or bf16) gradient, so huge, tiny or very unequal norms neither overflow nor
+    underflow; the update comes back in the input dtype.
 
     Zero gradients: ``g_R = 0`` gives ``update = 0`` (the norm bound
     ``||g_E_perp|| <= ||g_R|| = 0`` leaves no room for an energy step); ``g_E = 0``
@@ -152,26 +152,20 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     ``norm_ge_perp`` (after the rescale), ``rescaled`` (1.0 where the rescale fired).
     ``update - g_r`` is the rescaled ``g_E_perp``.
     """
-    dtype = g_r.dtype
-    g_r64, g_e64 = g_r.double(), g_e.double()
-    s = torch.maximum(g_r64.abs().max(), g_e64.abs().max()).clamp_min(eps)
-    r, e = g_r64 / s, g_e64 / s
-    n_r = torch.linalg.vector_norm(r)
-    n_e = torch.linalg.vector_norm(e)
-    u = r / n_r.clamp_min(eps)  # unit task direction (zero vector if g_R = 0)
-    perp = e - (u @ e) * u
-    perp = perp - (u @ perp) * u  # second Gram-Schmidt pass: orthogonal to float precision
-    n_p = torch.linalg.vector_norm(perp)
+    r, e = g_r.double(), g_e.double()
+    rr, ee, re = r @ r, e @ e, r @ e
+    perp = e - (re / rr.clamp_min(eps)) * r  # zero coefficient when g_R = 0
+    n_r, n_e, n_p = rr.sqrt(), ee.sqrt(), torch.linalg.vector_norm(perp)
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
-    update = ((r + scale * perp) * s).to(dtype)
+    update = r + scale * perp
     stats = {
-        "cos": (r @ e) / (n_r * n_e).clamp_min(eps),
-        "norm_gr": n_r * s,
-        "norm_ge": n_e * s,
-        "norm_ge_perp": scale * n_p * s,
+        "cos": re / (n_r * n_e).clamp_min(eps),
+        "norm_gr": n_r,
+        "norm_ge": n_e,
+        "norm_ge_perp": scale * n_p,
         "rescaled": (n_p > n_r).double(),
     }
-    return update, {k: v.to(dtype) for k, v in stats.items()}
+    return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -489,7 +483,7 @@ def assign_flat_grad(params, flat: torch.Tensor) -> None:
     i = 0
     for p in params:
         n = p.numel()
-        p.grad = flat[i:i + n].view_as(p).clone()
+        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
         i += n
 
 

@@ -13,7 +13,8 @@ methods interleaved so machine noise hits all alike), observation 223 / action
   ``two-backward`` (two ``autograd.grad`` through actor and critics,
   ``retain_graph``), ``batched`` (one ``autograd.grad`` of the stacked losses
   with ``is_grads_batched``), ``split`` (one critic backward on two detached
-  action copies + two actor VJPs; what the scripts use).
+  action copies + two actor VJPs; what the scripts use), ``split+batched-vjp``
+  (the same, the two actor VJPs as one batched backward).
 
 Part 2 (``--sps``): full training-loop steps/s of the three scripts side by
 side on one env (TensorBoard ``charts/SPS`` at the end of each run; the
@@ -86,6 +87,11 @@ def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden:
         g_r, g_e, *_ = sac_pegrad.actor_gradients(actor, qf, obs, alpha, scale, params)
         step_with(sac_pegrad.pegrad_project(g_r, g_e)[0])
 
+    g_r0, g_e0, *_ = sac_pegrad.actor_gradients(actor, qf, obs, alpha, scale, params)
+
+    def projection():
+        sac_pegrad.pegrad_project(g_r0, g_e0)
+
     def losses():
         a, logp = actor.sample(obs)
         q = qf(obs, a)
@@ -106,10 +112,24 @@ def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden:
     def split():
         return sac_pegrad.actor_gradients(actor, qf, obs, alpha, scale, params)[:2]
 
+    def split_batched():
+        """split, but the two actor VJPs as one batched backward (is_grads_batched)."""
+        a, logp = actor.sample(obs)
+        a_r, a_e = a.detach().requires_grad_(True), a.detach().requires_grad_(True)
+        q = qf(obs, torch.stack([a_r, a_r, a_e, a_e]))
+        dq_r, dq_e = torch.autograd.grad(torch.min(q[0], q[1]).sum() + torch.max(q[2], q[3]).sum(), [a_r, a_e])
+        b = obs.shape[0]
+        d_logp = torch.full((2, b), alpha / b)
+        gs = torch.autograd.grad([a, logp], params, grad_outputs=[torch.stack([-dq_r / b, scale * dq_e / b]), d_logp],
+                                 is_grads_batched=True)
+        flat = torch.cat([g.reshape(2, -1) for g in gs], 1)
+        return flat[0], flat[1]
+
     # exactness of the alternatives (same sampled action)
     ref = None
     exact = {}
-    for name, fn in (("two-backward", two_backward), ("batched", batched), ("split", split)):
+    for name, fn in (("two-backward", two_backward), ("batched", batched), ("split", split),
+                     ("split+batched-vjp", split_batched)):
         torch.manual_seed(1)
         try:
             g = fn()
@@ -122,9 +142,10 @@ def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden:
         exact[name] = f"max rel diff {err:.1e}"
 
     fns = {"critic update": critic, "actor: lambda": actor_lambda, "actor: PCGrad+": actor_pcgrad,
-           "actor: PEGrad": actor_pegrad}
+           "actor: PEGrad": actor_pegrad, "PEGrad projection only": projection}
     fns.update({f"grads: {k}": v for k, v in (("two-backward", two_backward), ("batched", batched),
-                                               ("split", split)) if not exact[k].startswith("unavail")})
+                                               ("split", split), ("split+batched-vjp", split_batched))
+                if not exact[k].startswith("unavail")})
     for fn in fns.values():
         fn()  # warm-up
     times = {k: [] for k in fns}
