@@ -141,11 +141,12 @@ def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     ``stats`` (0-dim tensors): ``cos`` (cosine of g_R, g_E), ``conflict`` (1.0 on
     conflict), ``norm_gr``, ``norm_ge``.
     """
-    r, e = g_r.double(), g_e.double()
+    r = g_r.to(torch.float64, copy=True)
+    e = g_e.to(torch.float64, copy=True)
     rr, ee, re = r @ r, e @ e, r @ e
     conflict = re < 0
     coef = torch.where(conflict, re / rr.clamp_min(eps), torch.zeros_like(re))
-    update = r + e - coef * r
+    update = e.add_(r).addcmul_(r, -coef)  # g_R + g_E - coef g_R, in place
     n_r, n_e = rr.sqrt(), ee.sqrt()
     stats = {
         "cos": re / (n_r * n_e).clamp_min(eps),

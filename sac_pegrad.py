@@ -152,12 +152,13 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     ``norm_ge_perp`` (after the rescale), ``rescaled`` (1.0 where the rescale fired).
     ``update - g_r`` is the rescaled ``g_E_perp``.
     """
-    r, e = g_r.double(), g_e.double()
-    rr, ee, re = r @ r, e @ e, r @ e
-    perp = e - (re / rr.clamp_min(eps)) * r  # zero coefficient when g_R = 0
+    r = g_r.to(torch.float64, copy=True)
+    perp = g_e.to(torch.float64, copy=True)  # becomes g_E_perp in place (fewest passes over the vector)
+    rr, ee, re = r @ r, perp @ perp, r @ perp
+    perp.addcmul_(r, -re / rr.clamp_min(eps))  # zero coefficient when g_R = 0
     n_r, n_e, n_p = rr.sqrt(), ee.sqrt(), torch.linalg.vector_norm(perp)
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
-    update = r + scale * perp
+    update = r.addcmul_(perp, scale)
     stats = {
         "cos": re / (n_r * n_e).clamp_min(eps),
         "norm_gr": n_r,

@@ -66,14 +66,15 @@ def test_pegrad_orthogonal_and_bounded(project, pair):
     n_r, n_e, n_p = norm64(g_r), norm64(g_e), float(np.linalg.norm(ge_perp.numpy()))
     # g_R . g_E_perp = 0 (relative to the natural scale of the product)
     assert abs(float(g_r.double() @ ge_perp)) <= 1e-5 * n_r * max(n_e, n_r) + 1e-300
-    # ||g_E_perp|| <= ||g_R|| (1 + 1e-6)
-    assert n_p <= n_r * (1 + 1e-6)
+    # ||g_E_perp|| <= ||g_R|| (1 + 1e-6)   (+ float32's subnormal spacing, for outputs below 1e-38)
+    tiny = 1.5e-45 * np.sqrt(g_r.numel())
+    assert n_p <= n_r * (1 + 1e-6) + tiny
     # diagnostics are finite and agree with the vectors
     for k, v in stats.items():
         assert torch.isfinite(v).all(), k
     assert float(stats["norm_gr"]) == pytest.approx(n_r, rel=1e-4, abs=1e-35)
     assert float(stats["norm_ge"]) == pytest.approx(n_e, rel=1e-4, abs=1e-35)
-    assert float(stats["norm_ge_perp"]) == pytest.approx(n_p, rel=1e-3, abs=1e-4 * n_r + 1e-35)
+    assert float(stats["norm_ge_perp"]) == pytest.approx(n_p, rel=1e-3, abs=1e-4 * n_r + 1e-35 + tiny)
     assert -1.0 - 1e-5 <= float(stats["cos"]) <= 1.0 + 1e-5
 
 
@@ -132,6 +133,7 @@ def test_pegrad_zero_gradients_are_safe(project):
 
 @pytest.mark.parametrize("project", PEGRAD + [sac_pcgrad.pcgrad_project],
                          ids=PEGRAD_IDS + ["sac_pcgrad.pcgrad_project"])
+@pytest.mark.filterwarnings("ignore:There is a performance drop")
 def test_projection_is_branch_free(project):
     """vmap refuses data-dependent Python control flow and .item(): a batched call must
     work and agree with per-sample calls."""
