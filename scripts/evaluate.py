@@ -1,0 +1,367 @@
+"""Evaluate a checkpoint of any PEGrad training script: N deterministic episodes.
+
+    python scripts/evaluate.py runs/sweep/dog-run/pegrad/seed1            # best.pt, else last.pt
+    python scripts/evaluate.py path/to/last.pt --episodes 50 --out results/dog-run-pegrad
+    python scripts/evaluate.py RUN_DIR --video dog-run.mp4                 # + an MP4 of episode 1
+
+The checkpoint (a ``torch.save``d dict) names its script (``ckpt["script"]``, imported from the
+repository root), whose ``load_policy(ckpt)`` gives the deterministic policy; the env is
+``envs.make_env(ckpt["env_id"], seed=SEED, energy=ckpt["args"]["energy"], **ckpt["env_options"])``.
+The episodes follow each other in one env seeded once with ``--seed`` (so they start from
+different states, reproducibly).
+
+Per episode: ``return``, ``length``, ``energy_abs_torque_per_step`` (mean Σ|τ| per step, the
+paper's energy), ``energy_mech_power_per_step`` (mean Σ|τ·ω|), and their episode totals
+``energy_abs_torque_total``, ``energy_mech_power_total``. Written to ``OUT.csv`` (one row per
+episode) and ``OUT.json`` (each metric's mean and 95 % bootstrap CI over the episodes, plus
+what was evaluated); the summary is printed. ``OUT`` defaults to ``RUN_DIR/eval/<checkpoint>``.
+
+``--video`` renders with MuJoCo's offscreen renderer: ``MUJOCO_GL`` if set, else EGL, else
+OSMesa, whichever works (a one-line message where none does), and writes the MP4 with the
+ffmpeg of the ``imageio-ffmpeg`` package (or an ``ffmpeg`` on PATH).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(HERE))
+if str(REPO) not in sys.path:
+    sys.path.insert(1, str(REPO))
+from stats import bootstrap_ci  # noqa: E402
+
+COLUMNS = ("episode", "return", "length", "energy_abs_torque_per_step", "energy_mech_power_per_step",
+           "energy_abs_torque_total", "energy_mech_power_total")
+METRICS = COLUMNS[1:]
+REQUIRED_KEYS = ("script", "args", "global_step", "env_id", "env_options")
+
+
+class EvalError(Exception):
+    """A one-line, user-facing error."""
+
+
+# ----------------------------------------------------------------------------- checkpoint
+def resolve_checkpoint(path: Path, which: str) -> Path:
+    if path.is_dir():
+        names = {"best": ("best.pt", "last.pt"), "last": ("last.pt",)}[which]
+        for name in names:
+            for cand in (path / "checkpoints" / name, path / name):
+                if cand.is_file():
+                    return cand
+        raise EvalError(f"no checkpoint in {path} (looked for {', '.join('checkpoints/' + n for n in names)})")
+    if not path.exists():
+        raise EvalError(f"checkpoint {path} not found")
+    return path
+
+
+def load_checkpoint(path: Path) -> dict:
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated file, not a torch file, pickle error, ...
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise EvalError(f"cannot read checkpoint {path} (corrupt or not a torch.save file): {msg}") from None
+    if not isinstance(ckpt, dict):
+        raise EvalError(f"checkpoint {path} holds a {type(ckpt).__name__}, not a dict")
+    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise EvalError(f"checkpoint {path} lacks {', '.join(missing)} (needs {', '.join(REQUIRED_KEYS)})")
+    if not isinstance(ckpt["args"], dict) or not isinstance(ckpt["env_options"], dict):
+        raise EvalError(f"checkpoint {path}: 'args' and 'env_options' must be dicts")
+    return ckpt
+
+
+def load_policy(ckpt: dict, device: str):
+    name = ckpt["script"]
+    try:
+        module = importlib.import_module(name)
+    except ImportError as e:
+        raise EvalError(f"checkpoint's script {name!r} cannot be imported: {e}") from None
+    if not hasattr(module, "load_policy"):
+        raise EvalError(f"script {name!r} has no load_policy(ckpt, device)")
+    return module.load_policy(ckpt, device=device)
+
+
+# ----------------------------------------------------------------------------- video
+_GL_PROBE = """
+import mujoco
+m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="1"/></worldbody></mujoco>')
+r = mujoco.Renderer(m, 16, 16)
+r.update_scene(mujoco.MjData(m))
+assert r.render().shape == (16, 16, 3)
+"""
+
+
+def pick_gl_backend() -> str:
+    """Set MUJOCO_GL to a backend that renders here (before mujoco is imported)."""
+    if "mujoco" in sys.modules and "MUJOCO_GL" in os.environ:
+        return os.environ["MUJOCO_GL"]
+    tried = []
+    cands = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]
+    for gl in cands:
+        env = dict(os.environ, MUJOCO_GL=gl)
+        if gl in ("egl", "osmesa"):
+            env["PYOPENGL_PLATFORM"] = gl
+        try:
+            p = subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, capture_output=True, text=True, timeout=60)
+            ok, why = p.returncode == 0, (p.stderr.strip().splitlines() or ["failed"])[-1]
+        except subprocess.TimeoutExpired:
+            ok, why = False, "timed out"
+        if ok:
+            os.environ["MUJOCO_GL"] = gl
+            if gl in ("egl", "osmesa"):
+                os.environ["PYOPENGL_PLATFORM"] = gl
+            return gl
+        tried.append(f"{gl}: {why}")
+    raise EvalError("--video needs an OpenGL backend for MuJoCo's offscreen renderer and none works here ("
+                    + "; ".join(tried) + "); install EGL (libegl1) or OSMesa (libosmesa6), or drop --video")
+
+
+def mujoco_handles(env):
+    """(MjModel, MjData) of an env: dm_control physics, or model/data attributes."""
+    import mujoco
+
+    u = env.unwrapped
+    phys = getattr(u, "physics", None)
+    if phys is not None and hasattr(phys, "model") and hasattr(phys.model, "ptr"):
+        return phys.model.ptr, phys.data.ptr
+    for m_name, d_name in (("model", "data"), ("_model", "_data"), ("mj_model", "mj_data")):
+        m, d = getattr(u, m_name, None), getattr(u, d_name, None)
+        if isinstance(m, mujoco.MjModel) and isinstance(d, mujoco.MjData):
+            return m, d
+    raise EvalError(f"cannot find the MuJoCo model of {type(u).__name__} for --video")
+
+
+class VideoWriter:
+    def __init__(self, path: Path, width: int, height: int, fps: float):
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            import imageio_ffmpeg
+
+            self._gen = imageio_ffmpeg.write_frames(str(path), (width, height), fps=fps, macro_block_size=1,
+                                                    quality=7, pix_fmt_out="yuv420p", output_params=["-an"])
+            self._gen.send(None)
+            self._proc = None
+        except ImportError:
+            ffmpeg = shutil.which("ffmpeg")
+            if ffmpeg is None:
+                raise EvalError("--video needs ffmpeg: pip install imageio-ffmpeg (in requirements.txt) "
+                                "or put ffmpeg on PATH") from None
+            self._gen = None
+            self._proc = subprocess.Popen(
+                [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}",
+                 "-r", str(fps), "-i", "-", "-an", "-pix_fmt", "yuv420p", "-vcodec", "libx264", str(path)],
+                stdin=subprocess.PIPE)
+
+    def write(self, frame: np.ndarray):
+        frame = np.ascontiguousarray(frame, dtype=np.uint8)
+        if self._gen is not None:
+            self._gen.send(frame)
+        else:
+            self._proc.stdin.write(frame.tobytes())
+
+    def close(self):
+        if self._gen is not None:
+            self._gen.close()
+        else:
+            self._proc.stdin.close()
+            if self._proc.wait() != 0:
+                raise EvalError(f"ffmpeg failed writing {self.path}")
+
+
+class Recorder:
+    def __init__(self, env, path: Path, width: int, height: int, camera: str | None):
+        import mujoco
+
+        self.model, self.data = mujoco_handles(env)
+        self.renderer = mujoco.Renderer(self.model, height, width)
+        if camera is None:
+            if self.model.ncam > 0:
+                self.camera = 0
+            else:  # no camera in the model: track the first body
+                cam = mujoco.MjvCamera()
+                mujoco.mjv_defaultFreeCamera(self.model, cam)
+                cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+                cam.trackbodyid = 1 if self.model.nbody > 1 else 0
+                cam.distance = max(2.0, 3.0 * float(self.model.stat.extent) / 2)
+                self.camera = cam
+        else:
+            self.camera = int(camera) if camera.lstrip("-").isdigit() else camera
+            if isinstance(self.camera, str) and mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera) < 0:
+                names = [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(self.model.ncam)]
+                raise EvalError(f"no camera {camera!r} in the model; cameras: {', '.join(map(str, names)) or 'none'}")
+        u = env.unwrapped
+        dt = getattr(u, "control_dt", None) or getattr(u, "dt", None)
+        fps = (1.0 / float(dt)) if dt else float(getattr(u, "metadata", {}).get("render_fps", 50))
+        self.writer = VideoWriter(path, width, height, fps)
+        self.frames = 0
+        self.fps = fps
+
+    def capture(self):
+        self.renderer.update_scene(self.data, camera=self.camera)
+        self.writer.write(self.renderer.render())
+        self.frames += 1
+
+    def close(self):
+        self.writer.close()
+        self.renderer.close()
+
+
+# ----------------------------------------------------------------------------- evaluation
+def run_episodes(policy, env, episodes: int, recorder=None, record_episodes: int = 0, max_steps: int | None = None,
+                 progress=None) -> list[dict]:
+    rows = []
+    obs, _ = env.reset()
+    for ep in range(episodes):
+        ret, n, e_abs, e_mech = 0.0, 0, 0.0, 0.0
+        rec = recorder is not None and ep < record_episodes
+        if rec:
+            recorder.capture()
+        while True:
+            act = np.asarray(policy(np.asarray(obs, dtype=np.float32)[None]))[0]
+            obs, r, terminated, truncated, info = env.step(act)
+            ret += float(r)
+            n += 1
+            e_abs += float(info["energy_abs_torque"])
+            e_mech += float(info["energy_mech_power"])
+            if rec:
+                recorder.capture()
+            if terminated or truncated or (max_steps is not None and n >= max_steps):
+                break
+        rows.append({"episode": ep, "return": ret, "length": n,
+                     "energy_abs_torque_per_step": e_abs / n, "energy_mech_power_per_step": e_mech / n,
+                     "energy_abs_torque_total": e_abs, "energy_mech_power_total": e_mech})
+        if progress:
+            progress(rows[-1])
+        obs, _ = env.reset()
+    return rows
+
+
+def summarize(rows: list[dict], n_boot: int) -> dict:
+    out = {}
+    for m in METRICS:
+        mean, lo, hi = bootstrap_ci([r[m] for r in rows], n_boot=n_boot)
+        out[m] = {"mean": mean, "ci95_low": lo, "ci95_high": hi, "std": float(np.std([r[m] for r in rows]))}
+    return out
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 2)[2])
+    ap.add_argument("checkpoint", type=Path, help="a checkpoint file, or a run dir (its checkpoints/best.pt, else last.pt)")
+    ap.add_argument("--which", choices=("best", "last"), default="best", help="checkpoint of a run dir (default best)")
+    ap.add_argument("--episodes", type=int, default=50, help="deterministic episodes (default 50, the paper's)")
+    ap.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env (default 12345)")
+    ap.add_argument("--out", type=Path, default=None, help="output prefix: writes OUT.csv and OUT.json")
+    ap.add_argument("--device", default="cpu", help="torch device of the policy (default cpu)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    ap.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many steps (default: the env's)")
+    ap.add_argument("--video", type=Path, default=None, help="write an MP4 of the first episode(s) here")
+    ap.add_argument("--video-episodes", type=int, default=1, help="episodes in the video (default 1)")
+    ap.add_argument("--video-size", default="480x640", help="HEIGHTxWIDTH of the video (default 480x640)")
+    ap.add_argument("--camera", default=None, help="camera id or name (default: camera 0, else tracking body 1)")
+    ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
+    ap.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be >= 1")
+    if args.max_steps is not None and args.max_steps < 1:
+        ap.error("--max-steps must be >= 1")
+    try:
+        h, w = (int(v) for v in args.video_size.lower().split("x"))
+        assert h > 0 and w > 0
+        args.video_hw = (h, w)
+    except (ValueError, AssertionError):
+        ap.error(f"--video-size must be HEIGHTxWIDTH, e.g. 480x640 (got {args.video_size!r})")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        path = resolve_checkpoint(args.checkpoint, args.which)
+        if args.video is not None:
+            gl = pick_gl_backend()  # before anything imports mujoco
+        import torch
+
+        torch.set_num_threads(max(1, args.threads))
+        ckpt = load_checkpoint(path)
+        import envs
+
+        try:
+            energy = ckpt["args"].get("energy", "abs_torque")
+            env = envs.make_env(ckpt["env_id"], seed=args.seed, energy=energy, **ckpt["env_options"])
+        except (ValueError, TypeError) as e:
+            raise EvalError(f"cannot build env {ckpt['env_id']!r} of the checkpoint: {e}") from None
+        policy = load_policy(ckpt, args.device)
+
+        recorder = None
+        if args.video is not None:
+            h, w = args.video_hw
+            recorder = Recorder(env, args.video, w, h, args.camera)
+
+        def progress(row):
+            if not args.quiet:
+                print(f"episode {row['episode'] + 1:3d}/{args.episodes}: return {row['return']:10.3f}  length "
+                      f"{row['length']:5d}  energy/step {row['energy_abs_torque_per_step']:9.4f}  "
+                      f"mech power/step {row['energy_mech_power_per_step']:9.4f}", flush=True)
+
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            rows = run_episodes(policy, env, args.episodes, recorder, args.video_episodes if recorder else 0,
+                                args.max_steps, progress)
+        wall = time.perf_counter() - t0
+        if recorder is not None:
+            recorder.close()
+        env.close()
+    except EvalError as e:
+        print(f"evaluate.py: {e}", file=sys.stderr)
+        return 1
+
+    summary = summarize(rows, args.n_boot)
+    out = args.out
+    if out is None:
+        run_dir = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+        out = run_dir / "eval" / path.stem
+    out.parent.mkdir(parents=True, exist_ok=True)
+    csv_path, json_path = Path(f"{out}.csv"), Path(f"{out}.json")
+    with open(csv_path, "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=COLUMNS)
+        wr.writeheader()
+        for r in rows:
+            wr.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+    meta = {"checkpoint": str(path), "script": ckpt["script"], "env_id": ckpt["env_id"],
+            "env_options": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v))
+                            for k, v in ckpt["env_options"].items()},
+            "energy_mode": ckpt["args"].get("energy", "abs_torque"), "global_step": int(ckpt["global_step"]),
+            "episodes": args.episodes, "seed": args.seed, "max_steps": args.max_steps, "confidence": 0.95,
+            "n_boot": args.n_boot, "wall_s": round(wall, 3), "metrics": summary,
+            "video": str(args.video) if args.video else None}
+    json_path.write_text(json.dumps(meta, indent=2) + "\n")
+
+    print(f"\n{ckpt['script']} on {ckpt['env_id']} at step {int(ckpt['global_step'])}: {args.episodes} deterministic "
+          f"episodes (seed {args.seed}), mean [95% bootstrap CI]")
+    for m in METRICS:
+        s = summary[m]
+        print(f"  {m:28s} {s['mean']:12.4f}  [{s['ci95_low']:.4f}, {s['ci95_high']:.4f}]")
+    print(f"wrote {csv_path} and {json_path}" + (f" and {args.video} ({recorder.frames} frames, {gl})" if args.video else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

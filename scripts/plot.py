@@ -1,0 +1,452 @@
+"""The paper's figures and tables from the TensorBoard logs of a sweep.
+
+    python scripts/plot.py runs/sweep                       # -> runs/sweep/figures/
+    python scripts/plot.py runs/sweep --tasks dog-run --select final --out figs
+
+For every task found it draws
+  (i)   ``pareto_<task>``: energy vs return of the selected policy of each run (one light
+        marker per seed, one solid marker per method at the mean; PEGrad is a star);
+  (ii)  ``return_<task>``: return vs env steps, mean over seeds with a 95 % bootstrap band;
+  (iii) ``energy_<task>``: energy per step vs env steps, same bands;
+as PNG and PDF, and writes ``summary.csv`` and ``summary.md``: return and energy of the
+selected policies per task x method (mean and 95 % bootstrap CI over seeds) with the relative
+energy change against the reference run of the task (``base``, else ``lambda-0``; for the PPO
+runs ``ppo-penalty-0``, else ``ppo-lambda-0``).
+
+Runs are found under the given folders as dirs holding ``events.out.tfevents.*`` files. Task,
+method and seed come from the sweep layout ``TASK/METHOD/seedN`` (``scripts/sweep.sh``), else
+from CleanRL's run name ``TASK__METHOD__SEED__TIME``. Scalars (global step = env steps):
+evaluation curves use ``eval/return`` and ``eval/energy_per_step`` when a run logs them (else
+the training episodes' ``charts/episodic_return`` and ``charts/episodic_energy_per_step``).
+The selected policy of a run (``--select``) is ``best``: the evaluation with the highest mean
+return, whose energy is the energy measured in that same evaluation (the paper's checkpoint
+choice, ``checkpoints/best.pt``), or ``final``: the last evaluation. Without ``eval/*`` scalars,
+``final`` is the mean of the last ``--last-k`` training episodes and ``best`` the best such
+window. A resumed run may log again from its checkpoint's step: when a run's steps go back,
+what it had logged from that step on is dropped (the resumed session's values win).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stats import bootstrap_ci  # noqa: E402
+
+RETURN_TAGS = ("eval/return", "charts/episodic_return")
+ENERGY_TAGS = {
+    "per_step": ("eval/energy_per_step", "charts/episodic_energy_per_step"),
+    "total": ("eval/energy", "charts/episodic_energy"),
+}
+SEED_DIR = re.compile(r"^seed(\d+)$")
+CLEANRL_NAME = re.compile(r"^(?P<task>[^_]+(?:_[^_]+)*?)__(?P<method>.+?)__(?P<seed>\d+)(?:__\d+)?$")
+
+
+class PlotError(Exception):
+    """Bad input (no runs, unknown task, missing scalars); the message says what to do."""
+
+
+@dataclass
+class Run:
+    path: Path
+    task: str
+    method: str
+    seed: int
+    scalars: dict = field(default_factory=dict)  # tag -> (steps, values), sorted by step
+
+
+# ----------------------------------------------------------------------------- reading
+def _clean_series(events) -> tuple[np.ndarray, np.ndarray]:
+    """Scalar events -> (steps, values) sorted by step, with restarts purged.
+
+    Events are taken in wall-time order; when a step goes backwards (a resumed run re-logging
+    from its checkpoint), the earlier points at or after that step are dropped.
+    """
+    pts: list[tuple[int, float]] = []
+    for ev in sorted(events, key=lambda e: e.wall_time):
+        if pts and ev.step < pts[-1][0]:  # a restart: forget what the crashed session logged from here on
+            while pts and pts[-1][0] >= ev.step:
+                pts.pop()
+        pts.append((int(ev.step), float(ev.value)))
+    if not pts:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    steps, values = zip(*pts)
+    return np.asarray(steps, dtype=np.int64), np.asarray(values, dtype=np.float64)
+
+
+def read_scalars(run_dir: Path) -> dict:
+    """All scalars of the event files in ``run_dir`` (not its subfolders)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0, "tensors": 0, "histograms": 1,
+                                                        "images": 1, "audio": 1, "compressedHistograms": 1})
+    acc.Reload()
+    return {tag: _clean_series(acc.Scalars(tag)) for tag in acc.Tags().get("scalars", [])}
+
+
+def _identify(run_dir: Path, root: Path) -> tuple[str, str, int] | None:
+    parts = run_dir.resolve().relative_to(root.resolve()).parts if run_dir.resolve() != root.resolve() else ()
+    if len(parts) >= 3 and SEED_DIR.match(parts[-1]):
+        return parts[-3], parts[-2], int(SEED_DIR.match(parts[-1]).group(1))
+    m = CLEANRL_NAME.match(run_dir.name)
+    if m:
+        return m.group("task"), m.group("method"), int(m.group("seed"))
+    return None
+
+
+def find_runs(roots: list[Path]) -> list[Run]:
+    runs = []
+    for root in roots:
+        if not root.exists():
+            raise PlotError(f"{root}: no such folder")
+        dirs = {p.parent for p in root.rglob("events.out.tfevents.*") if p.is_file()}
+        for d in sorted(dirs):
+            ident = _identify(d, root)
+            if ident is None:
+                print(f"plot.py: skipping {d}: not TASK/METHOD/seedN nor TASK__METHOD__SEED__TIME", file=sys.stderr)
+                continue
+            runs.append(Run(d, *ident))
+    if not runs:
+        raise PlotError(f"no TensorBoard event files under {', '.join(map(str, roots))}")
+    return runs
+
+
+# ----------------------------------------------------------------------------- selection
+def _series(run: Run, tags) -> tuple[str, np.ndarray, np.ndarray] | None:
+    for t in tags:
+        if t in run.scalars and len(run.scalars[t][0]):
+            return (t, *run.scalars[t])
+    return None
+
+
+def _at_steps(steps_src, values_src, steps) -> np.ndarray:
+    """Value logged at each of ``steps`` (the last one logged at or before it)."""
+    idx = np.searchsorted(steps_src, steps, side="right") - 1
+    return values_src[np.clip(idx, 0, len(values_src) - 1)]
+
+
+def select_point(run: Run, select: str, energy: str, last_k: int) -> tuple[float, float, int]:
+    """(return, energy, step) of the selected policy of ``run``."""
+    r = _series(run, RETURN_TAGS)
+    e = _series(run, ENERGY_TAGS[energy])
+    if r is None or e is None:
+        raise PlotError(f"{run.path}: needs {' or '.join(RETURN_TAGS)} and {' or '.join(ENERGY_TAGS[energy])} scalars")
+    rtag, rs, rv = r
+    etag, es, ev = e
+    if rtag.startswith("eval/"):
+        i = int(np.argmax(rv)) if select == "best" else len(rv) - 1  # argmax: first best on ties
+        return float(rv[i]), float(_at_steps(es, ev, rs[i:i + 1])[0]), int(rs[i])
+    # training episodes: windows of last_k episodes (energy of the same episodes)
+    k = max(1, min(last_k, len(rv)))
+    e_on_r = _at_steps(es, ev, rs)
+    kern = np.ones(k) / k
+    rw, ew = np.convolve(rv, kern, "valid"), np.convolve(e_on_r, kern, "valid")
+    i = int(np.argmax(rw)) if select == "best" else len(rw) - 1
+    return float(rw[i]), float(ew[i]), int(rs[i + k - 1])
+
+
+def curves(runs: list[Run], tags, n_points: int, smooth: int):
+    """Seeds' curves on a common step grid: (grid, (n_seeds, n_points)) or None."""
+    series = []
+    for run in runs:
+        s = _series(run, tags)
+        if s is None:
+            continue
+        _, st, va = s
+        if len(st) > 1 and np.any(np.diff(st) == 0):  # several episodes ending at one step: their mean
+            st, inv = np.unique(st, return_inverse=True)
+            va = np.bincount(inv, weights=va) / np.bincount(inv)
+        if smooth > 1 and len(va) > 1:
+            k = min(smooth, len(va))
+            va = np.convolve(np.pad(va, (k - 1, 0), mode="edge"), np.ones(k) / k, "valid")
+        series.append((st, va))
+    if not series:
+        return None
+    lo = max(st[0] for st, _ in series)
+    hi = min(st[-1] for st, _ in series)
+    if hi <= lo:
+        grid = np.asarray([hi], dtype=np.float64)
+    else:
+        grid = np.linspace(lo, hi, n_points)
+    ys = np.stack([np.interp(grid, st, va) for st, va in series])
+    return grid, ys
+
+
+# ----------------------------------------------------------------------------- labels, styles
+def method_label(m: str) -> str:
+    if m == "pegrad":
+        return "PEGrad"
+    if m == "pcgrad":
+        return "PCGrad+"
+    if m == "base":
+        return "Base"
+    mm = re.match(r"^(ppo-)?(lambda|penalty)-(.+)$", m)
+    if mm:
+        pre = "AMP+PPO " if mm.group(1) else ""
+        return f"{pre}{'λ' if mm.group(2) == 'lambda' else 'penalty'}={mm.group(3)}"
+    if m == "ppo-pegrad":
+        return "PEGrad (PPO)"
+    if m == "ppo-pegrad-chain":
+        return "PEGrad-chain (PPO)"
+    return m
+
+
+def _lam(m: str) -> float | None:
+    mm = re.match(r"^(?:ppo-)?(?:lambda|penalty)-(.+)$", m)
+    try:
+        return float(mm.group(1)) if mm else None
+    except ValueError:
+        return None
+
+
+def method_order(methods) -> list[str]:
+    def key(m):
+        if m == "base":
+            return (0, 0.0, m)
+        lam = _lam(m)
+        if lam is not None:
+            return (1, lam, m)
+        return {"pcgrad": (2, 0.0, m), "pegrad": (4, 0.0, m)}.get(m, (3, 0.0, m))
+    return sorted(set(methods), key=key)
+
+
+def reference_method(methods) -> str | None:
+    for m in ("base", "lambda-0", "ppo-penalty-0", "ppo-lambda-0"):
+        if m in methods:
+            return m
+    for m in methods:  # lambda-0.0 and the like
+        if _lam(m) == 0.0:
+            return m
+    return None
+
+
+def style(m: str, methods: list[str]):
+    import matplotlib
+
+    order = method_order(methods)
+    lam_methods = [x for x in order if _lam(x) is not None and x != "base"]
+    if m in ("pegrad", "ppo-pegrad"):
+        return dict(color="#D4853B", marker="*", size=16)  # the paper's orange star
+    if m == "ppo-pegrad-chain":
+        return dict(color="#9C4A1A", marker="P", size=11)
+    if m == "pcgrad":
+        return dict(color="#2E7D32", marker="^", size=10)
+    if m == "base":
+        return dict(color="#444444", marker="s", size=9)
+    if m in lam_methods:
+        cmap = matplotlib.colormaps["Blues"]
+        f = 0.35 + 0.6 * (lam_methods.index(m) + 1) / max(len(lam_methods), 1)
+        return dict(color=cmap(f), marker="o", size=9)
+    others = [x for x in order if x not in lam_methods and x not in ("pegrad", "pcgrad", "base")]
+    cmap = matplotlib.colormaps["tab10"]
+    return dict(color=cmap(others.index(m) % 10 if m in others else 0), marker="D", size=8)
+
+
+# ----------------------------------------------------------------------------- drawing
+def _save(fig, out: Path, name: str, written: list[Path]):
+    for ext in ("png", "pdf"):
+        p = out / f"{name}.{ext}"
+        fig.savefig(p, dpi=150, bbox_inches="tight")
+        written.append(p)
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+
+
+def draw_task(task: str, task_runs: list[Run], points: dict, args, out: Path, written: list[Path]):
+    import matplotlib.pyplot as plt
+
+    methods = method_order({r.method for r in task_runs})
+    elabel = "energy per step (Σ|τ|)" if args.energy == "per_step" else "energy per episode (Σ|τ|)"
+
+    # (i) Pareto: energy vs return
+    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    for m in methods:
+        pts = [points[id(r)] for r in task_runs if r.method == m]
+        st = style(m, methods)
+        xs = [p[1] for p in pts]
+        ys = [p[0] for p in pts]
+        ax.scatter(xs, ys, s=st["size"] ** 2 * 0.6, marker=st["marker"], color=st["color"], alpha=0.3,
+                   edgecolors="none")
+        ax.scatter([np.mean(xs)], [np.mean(ys)], s=st["size"] ** 2 * 1.4, marker=st["marker"], color=st["color"],
+                   edgecolors="black", linewidths=0.6, label=f"{method_label(m)} (n={len(pts)})", zorder=3)
+    ax.set_xlabel(elabel)
+    ax.set_ylabel("return")
+    ax.set_title(f"{task}: {args.select} policies")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    _save(fig, out, f"pareto_{_safe(task)}", written)
+    plt.close(fig)
+
+    # (ii) return and (iii) energy vs env steps
+    for kind, tags, ylabel in (("return", RETURN_TAGS, "return"), ("energy", ENERGY_TAGS[args.energy], elabel)):
+        fig, ax = plt.subplots(figsize=(5.6, 4.0))
+        drew = False
+        for m in methods:
+            c = curves([r for r in task_runs if r.method == m], tags, args.points, args.smooth)
+            if c is None:
+                continue
+            grid, ys = c
+            mean, lo, hi = bootstrap_ci(ys, axis=0, n_boot=args.n_boot)
+            st = style(m, methods)
+            ax.plot(grid, mean, color=st["color"], label=f"{method_label(m)} (n={len(ys)})",
+                    lw=2.2 if m in ("pegrad", "ppo-pegrad") else 1.4)
+            ax.fill_between(grid, lo, hi, color=st["color"], alpha=0.2, linewidth=0)
+            drew = True
+        if not drew:
+            plt.close(fig)
+            continue
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{task}: {'sample' if kind == 'return' else 'energy'} efficiency (95% bootstrap CI)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+        _save(fig, out, f"{kind}_{_safe(task)}", written)
+        plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- table
+def summary_rows(runs: list[Run], points: dict, n_boot: int) -> list[dict]:
+    rows = []
+    for task in sorted({r.task for r in runs}):
+        task_runs = [r for r in runs if r.task == task]
+        methods = method_order({r.method for r in task_runs})
+        ref = reference_method(methods)
+        stats = {}
+        for m in methods:
+            pts = [points[id(r)] for r in sorted(task_runs, key=lambda r: r.seed) if r.method == m]
+            rm, rlo, rhi = bootstrap_ci([p[0] for p in pts], n_boot=n_boot)
+            em, elo, ehi = bootstrap_ci([p[1] for p in pts], n_boot=n_boot)
+            stats[m] = dict(task=task, method=m, label=method_label(m), n_seeds=len(pts),
+                            seeds=" ".join(str(r.seed) for r in sorted(task_runs, key=lambda r: r.seed) if r.method == m),
+                            return_mean=rm, return_ci_low=rlo, return_ci_high=rhi,
+                            energy_mean=em, energy_ci_low=elo, energy_ci_high=ehi,
+                            steps_mean=float(np.mean([p[2] for p in pts])))
+        for m in methods:
+            s = stats[m]
+            if ref is not None and stats[ref]["energy_mean"] != 0:
+                s["reference"] = ref
+                s["energy_change_pct"] = 100.0 * (s["energy_mean"] - stats[ref]["energy_mean"]) / stats[ref]["energy_mean"]
+            else:
+                s["reference"] = ""
+                s["energy_change_pct"] = float("nan")
+            rows.append(s)
+    return rows
+
+
+CSV_FIELDS = ("task", "method", "label", "n_seeds", "seeds", "return_mean", "return_ci_low", "return_ci_high",
+              "energy_mean", "energy_ci_low", "energy_ci_high", "energy_change_pct", "reference", "steps_mean")
+
+
+def write_tables(rows: list[dict], out: Path, args, written: list[Path]):
+    p = out / "summary.csv"
+    with open(p, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items() if k in CSV_FIELDS})
+    written.append(p)
+
+    def fmt(x):
+        return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}" if abs(x) < 1e4 else f"{x:.0f}"
+
+    lines = [f"Selected policy: **{args.select}**; energy: **{args.energy.replace('_', ' ')}** (Σ|τ|); "
+             "mean over seeds [95 % bootstrap CI]; Δenergy relative to the task's reference run.", "",
+             "| task | method | seeds | return | energy | Δenergy vs ref |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        d = "–" if math.isnan(r["energy_change_pct"]) else (
+            "ref" if r["method"] == r["reference"] else f"{r['energy_change_pct']:+.1f} %")
+        lines.append(f"| {r['task']} | {r['label']} | {r['n_seeds']} | {fmt(r['return_mean'])} "
+                     f"[{fmt(r['return_ci_low'])}, {fmt(r['return_ci_high'])}] | {fmt(r['energy_mean'])} "
+                     f"[{fmt(r['energy_ci_low'])}, {fmt(r['energy_ci_high'])}] | {d} |")
+    p = out / "summary.md"
+    p.write_text("\n".join(lines) + "\n")
+    written.append(p)
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- main
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 2)[2])
+    ap.add_argument("roots", nargs="+", type=Path, help="sweep roots or run dirs (searched recursively)")
+    ap.add_argument("--out", type=Path, default=None, help="output folder (default: FIRST_ROOT/figures)")
+    ap.add_argument("--tasks", default=None, help="comma-separated tasks to plot (default: all found)")
+    ap.add_argument("--methods", default=None, help="comma-separated methods to keep (default: all found)")
+    ap.add_argument("--select", choices=("best", "final"), default="best",
+                    help="policy of each run for the Pareto plot and the table (default: best)")
+    ap.add_argument("--energy", choices=tuple(ENERGY_TAGS), default="per_step",
+                    help="energy per step (default) or per episode")
+    ap.add_argument("--last-k", type=int, default=10, help="training episodes per window without eval/* (default 10)")
+    ap.add_argument("--points", type=int, default=200, help="points per curve (default 200)")
+    ap.add_argument("--smooth", type=int, default=1, help="moving average over this many logged points (default 1)")
+    ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
+    ap.add_argument("--no-figures", action="store_true", help="tables only")
+    args = ap.parse_args(argv)
+    for name in ("last_k", "points", "smooth", "n_boot"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        runs = find_runs(args.roots)
+        if args.tasks:
+            want = [t.strip() for t in args.tasks.split(",") if t.strip()]
+            found = sorted({r.task for r in runs})
+            bad = [t for t in want if t not in found]
+            if bad:
+                raise PlotError(f"task(s) {', '.join(bad)} not found; found: {', '.join(found)}")
+            runs = [r for r in runs if r.task in want]
+        if args.methods:
+            want = [m.strip() for m in args.methods.split(",") if m.strip()]
+            found = sorted({r.method for r in runs})
+            bad = [m for m in want if m not in found]
+            if bad:
+                raise PlotError(f"method(s) {', '.join(bad)} not found; found: {', '.join(found)}")
+            runs = [r for r in runs if r.method in want]
+        keys = {}
+        for r in runs:
+            k = (r.task, r.method, r.seed)
+            if k in keys:
+                raise PlotError(f"two runs for task {r.task}, method {r.method}, seed {r.seed}: {keys[k]} and {r.path}")
+            keys[k] = r.path
+            r.scalars = read_scalars(r.path)
+        points = {}
+        for r in runs:
+            points[id(r)] = select_point(r, args.select, args.energy, args.last_k)
+    except PlotError as e:
+        print(f"plot.py: {e}", file=sys.stderr)
+        return 1
+
+    out = args.out or (args.roots[0] / "figures")
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    rows = summary_rows(runs, points, args.n_boot)
+    table = write_tables(rows, out, args, written)
+    if not args.no_figures:
+        os.environ.setdefault("MPLBACKEND", "Agg")
+        import matplotlib
+
+        matplotlib.use("Agg")
+        for task in sorted({r.task for r in runs}):
+            draw_task(task, [r for r in runs if r.task == task], points, args, out, written)
+    print(table)
+    print(f"\nplot.py: {len(runs)} runs, {len({r.task for r in runs})} task(s); wrote {len(written)} files to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
