@@ -240,15 +240,17 @@ full_cmd() {
   esac
 }
 
-# exec_run BASE DIR: run it (output appended to DIR.log), return its exit status.
+# exec_run BASE DIR [exec]: run it (output appended to DIR.log), return its exit status;
+# with "exec", replace this shell by the run (the Slurm array task: signals reach it directly).
 exec_run() {
-  local base="$1" dir="$2" state
+  local base="$1" dir="$2" how="${3:-}" state
   state="$(run_state "$dir")"
   if [[ "$state" == done ]]; then echo "sweep.sh: skip (DONE) $dir"; return 0; fi
   full_cmd "$base" "$dir"
   mkdir -p "$(dirname "$dir")"
   { echo "# $(date -u +%FT%TZ) sweep.sh: $state on $(hostname -s)${SLURM_JOB_ID:+ (slurm job $SLURM_JOB_ID, restart ${SLURM_RESTART_COUNT:-0})}"
     printf '# %s\n' "$(printf '%q ' "${CMD[@]}")"; } >>"$dir.log"
+  if [[ "$how" == exec ]]; then exec "${CMD[@]}" >>"$dir.log" 2>&1 </dev/null; fi
   "${CMD[@]}" >>"$dir.log" 2>&1 </dev/null
 }
 
@@ -261,10 +263,7 @@ if [[ "$MODE" == exec ]]; then
   [[ -n "$line" ]] || die "no run $EXEC_INDEX in $EXEC_LIST"
   dir="${line%%$'\t'*}" base="${line#*$'\t'}"
   echo "sweep.sh: array task $EXEC_INDEX -> $dir ($(run_state "$dir"))"
-  exec_run "$base" "$dir"
-  rc=$?
-  echo "sweep.sh: array task $EXEC_INDEX exit $rc"
-  exit $rc
+  exec_run "$base" "$dir" exec
 fi
 
 expand_runs
@@ -313,11 +312,15 @@ case "$MODE" in
       [[ -n "${OPT[slurm_account]:-}" ]] && echo "#SBATCH --account=${OPT[slurm_account]}"
       for a in "${SBATCH_ARGS[@]}"; do echo "#SBATCH $a"; done
       echo 'task="${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"'
-      # Near the time limit Slurm sends USR1 to this shell: requeue the task so it resumes later.
-      echo 'trap '"'"'echo "sweep: time limit near, requeueing $task"; scontrol requeue "$task"'"'"' USR1'
+      # The run goes in the background so that this shell can handle signals while it runs:
+      # near the time limit (--time) Slurm sends USR1 here: requeue the task, it resumes later;
+      # TERM (preemption, scancel, requeue) is passed on to the run, which may save a checkpoint.
+      echo 'trap '"'"'echo "sweep.sh: time limit near, requeueing $task"; scontrol requeue "$task"'"'"' USR1'
+      echo 'trap '"'"'kill -TERM "$pid" 2>/dev/null'"'"' TERM'
       printf 'bash %q --exec-list %q --index "$SLURM_ARRAY_TASK_ID" &\n' "$SWEEP_SH" "$jobdir/runs.tsv"
       echo 'pid=$!'
       echo 'while :; do wait "$pid"; rc=$?; kill -0 "$pid" 2>/dev/null || break; done'
+      echo 'echo "sweep.sh: array task $SLURM_ARRAY_TASK_ID exit $rc"'
       echo 'exit $rc'
     } >"$jobdir/job.sbatch"
     echo "sweep.sh: $k runs -> $jobdir/job.sbatch (run list $jobdir/runs.tsv)"

@@ -26,11 +26,20 @@ export SLURM_CONF="$dir/slurm.conf"
 
 fail() { echo "start_slurm.sh: Slurm cannot start: $*" >&2; exit 1; }
 
+# stop_daemon NAME: end the daemon whose pid file this script's config names, if it is that daemon
+stop_daemon() {
+  local pid
+  pid="$(cat "$dir/$1.pid" 2>/dev/null)" || return 0
+  if [[ "$pid" =~ ^[0-9]+$ && "$(cat "/proc/$pid/comm" 2>/dev/null)" == "$1" ]]; then
+    kill "$pid" 2>/dev/null
+    for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
+  fi
+  rm -f "$dir/$1.pid"
+}
+
 if (( stop )); then
-  for d in slurmd slurmctld; do
-    [[ -f "$dir/$d.pid" ]] && kill "$(cat "$dir/$d.pid")" 2>/dev/null
-    rm -f "$dir/$d.pid"
-  done
+  stop_daemon slurmd
+  stop_daemon slurmctld
   exit 0
 fi
 
@@ -71,7 +80,7 @@ SlurmctldPidFile=$dir/slurmctld.pid
 SlurmdPidFile=$dir/slurmd.pid
 SlurmctldLogFile=$dir/log/slurmctld.log
 SlurmdLogFile=$dir/log/slurmd.log
-ProctrackType=proctrack/linuxproc
+ProctrackType=proctrack/pgid
 TaskPlugin=task/none
 SelectType=select/cons_tres
 SelectTypeParameters=CR_Core
@@ -88,10 +97,9 @@ PartitionName=debug Nodes=$node Default=YES MaxTime=INFINITE State=UP OverSubscr
 CONF
 : >"$dir/cgroup.conf"   # not used (no cgroup plugins), but some versions look for it
 
-# Stale daemons from an earlier start of this script.
-for d in slurmd slurmctld; do
-  [[ -f "$dir/$d.pid" ]] && kill "$(cat "$dir/$d.pid")" 2>/dev/null && sleep 0.5
-done
+# Daemons from an earlier start of this script that no longer answer.
+stop_daemon slurmd
+stop_daemon slurmctld
 
 slurmctld -c -f "$SLURM_CONF" >>"$dir/log/slurmctld.out" 2>&1 || fail "slurmctld did not start (see $dir/log/slurmctld.log)"
 slurmd -f "$SLURM_CONF" -N "$node" >>"$dir/log/slurmd.out" 2>&1 || fail "slurmd did not start (see $dir/log/slurmd.log)"

@@ -1,0 +1,639 @@
+"""Experiment tooling: scripts/sweep.sh (local and Slurm), scripts/plot.py, scripts/evaluate.py, scripts/stats.py.
+
+Tests that need the SAC training script (tiny real sweeps, a real checkpoint) skip while
+sac_pegrad.py is not in the tree; the Slurm tests skip when scripts/ci/start_slurm.sh cannot
+start a local Slurm (it says why). Everything else runs on a bare checkout.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shlex
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SWEEP = REPO / "scripts" / "sweep.sh"
+SWEEP_SLURM = REPO / "scripts" / "sweep_slurm.sh"
+sys.path.insert(0, str(REPO / "scripts"))
+from stats import bootstrap_ci  # noqa: E402
+
+PY = sys.executable
+ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+HAVE_SAC = (REPO / "sac_pegrad.py").is_file()
+needs_sac = pytest.mark.skipif(not HAVE_SAC, reason="sac_pegrad.py is not in the tree yet (lead's issue-7 part)")
+# the smallest sac_pegrad.py run that reaches gradient steps and writes its checkpoints
+TINY_SAC = ["--arch", "mlp", "--hidden-dim", "32", "--batch-size", "32", "--total-timesteps", "300",
+            "--learning-starts", "100", "--eval-every", "0", "--checkpoint-every", "200"]
+
+
+def sh(args, check=True, timeout=120, env=None, **kw):
+    p = subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=timeout, env=env or ENV, **kw)
+    if check and p.returncode != 0:
+        raise AssertionError(f"{args} exited {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}")
+    return p
+
+
+# ============================================================================ stats
+def test_bootstrap_ci_contains_the_mean_and_shrinks_with_more_seeds():
+    rng = np.random.default_rng(7)
+    widths = {}
+    for n in (3, 10, 40):
+        w = []
+        for _ in range(20):
+            x = rng.normal(5.0, 2.0, size=n)
+            mean, lo, hi = bootstrap_ci(x, n_boot=2000, seed=1)
+            assert mean == pytest.approx(x.mean())
+            assert lo <= mean <= hi
+            assert lo >= x.min() and hi <= x.max()
+            w.append(hi - lo)
+        widths[n] = np.mean(w)
+    assert widths[3] > widths[10] > widths[40]
+    # the width of a percentile bootstrap scales like 1/sqrt(n): 2 sigma * 1.96 / sqrt(n) roughly
+    assert widths[40] == pytest.approx(2 * 1.96 * 2.0 / math.sqrt(40), rel=0.25)
+
+
+def test_bootstrap_ci_exact_cases_and_axis():
+    # two values: resampled means are x1, (x1+x2)/2, x2 with probabilities 1/4, 1/2, 1/4
+    assert bootstrap_ci([2.0, 4.0]) == (3.0, 2.0, 4.0)
+    assert bootstrap_ci([7.5]) == (7.5, 7.5, 7.5)
+    assert bootstrap_ci([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
+    x = np.random.default_rng(0).normal(size=(4, 6))
+    m, lo, hi = bootstrap_ci(x, axis=0, n_boot=500, seed=3)
+    for k in range(6):  # same resamples along the curve = the 1-D result of each column
+        assert (m[k], lo[k], hi[k]) == pytest.approx(bootstrap_ci(x[:, k], n_boot=500, seed=3))
+    assert bootstrap_ci(x, n_boot=500, seed=3) == bootstrap_ci(x, n_boot=500, seed=3)
+    for bad in ([], [1.0, float("nan")]):
+        with pytest.raises(ValueError):
+            bootstrap_ci(bad)
+    with pytest.raises(ValueError, match="confidence"):
+        bootstrap_ci([1.0, 2.0], confidence=1.5)
+
+
+# ============================================================================ sweep.sh, no training
+def expected_command(root, script_dir, script, task, tag, seed, margs, total=None, extra=(), how="--run-dir"):
+    cmd = [PY, f"{script_dir}/{script}"]
+    if not script.startswith("ppo"):
+        cmd += ["--env", task]
+    cmd += ["--seed", str(seed), "--exp-name", tag, *margs]
+    if total is not None:
+        cmd += ["--total-timesteps", str(total)]
+    cmd += [*extra, how, f"{root}/{task}/{tag}/seed{seed}"]
+    return cmd
+
+
+def test_sweep_dry_run_expands_tasks_methods_lambdas_seeds(tmp_path):
+    root = tmp_path / "sw"
+    # one run finished, one interrupted: the dry run must skip the first and resume the second
+    (root / "dog-run" / "pegrad" / "seed2").mkdir(parents=True)
+    (root / "dog-run" / "pegrad" / "seed2" / "DONE").write_text("")
+    (root / "h1-walk" / "lambda-0.1" / "seed1" / "checkpoints").mkdir(parents=True)
+    (root / "h1-walk" / "lambda-0.1" / "seed1" / "checkpoints" / "last.pt").write_bytes(b"x")
+    p = sh(["bash", SWEEP, "--dry-run", "--tasks", "dog-run,h1-walk,go2", "--methods", "pegrad,lambda,base,pcgrad,ppo",
+            "--lams", "0.01,0.1", "--seeds", "1-2", "--total-timesteps", "1000", "--root", root,
+            "--python", PY, "--", "--arch", "mlp", "--hidden-dim", "64"])
+    assert not (root / "go2-saw").exists() and not any(root.glob("*.log")), "a dry run must not run anything"
+    lines = [ln for ln in p.stdout.splitlines() if ln.strip()]
+    got = [shlex.split(ln) for ln in lines if not ln.startswith("#")]
+    skips = [ln for ln in lines if ln.startswith("#")]
+    assert skips == [f"# skip (DONE): {root}/dog-run/pegrad/seed2"]
+    extra = ["--arch", "mlp", "--hidden-dim", "64"]
+    exp = []
+    for task in ("dog-run", "h1-walk", "go2-saw"):
+        for method in ("pegrad", "lambda", "base", "pcgrad", "ppo-penalty", "ppo-pegrad"):
+            if method.startswith("ppo") != (task == "go2-saw") and method.startswith("ppo"):
+                continue
+            variants = {
+                "pegrad": [("sac_pegrad.py", "pegrad", [])],
+                "pcgrad": [("sac_pcgrad.py", "pcgrad", [])],
+                "lambda": [("sac_lambda.py", f"lambda-{v}", ["--lam", v]) for v in ("0.01", "0.1")],
+                "base": [("sac_lambda.py", "base", ["--lam", "0"])],
+                "ppo-penalty": [("ppo_pegrad_go2.py", f"ppo-penalty-{v}", ["--method", "penalty", "--torque-penalty", v])
+                                for v in ("0", "0.0002")],
+                "ppo-pegrad": [("ppo_pegrad_go2.py", "ppo-pegrad", ["--method", "pegrad"])],
+            }[method]
+            for script, tag, margs in variants:
+                for seed in (1, 2):
+                    if (task, tag, seed) == ("dog-run", "pegrad", 2):
+                        continue
+                    how = "--resume" if (task, tag, seed) == ("h1-walk", "lambda-0.1", 1) else "--run-dir"
+                    exp.append(expected_command(root, REPO, script, task, tag, seed, margs, 1000, extra, how))
+    assert got == exp
+    # SAC methods on go2-saw are allowed, PPO ones on a non-go2 task are not combined
+    assert sum(c[1].endswith("ppo_pegrad_go2.py") for c in got) == 6
+    assert any(c[1].endswith("sac_pegrad.py") and "go2-saw" in c for c in got)
+
+
+def test_sweep_config_file_and_command_line_precedence(tmp_path):
+    cfg = tmp_path / "sweep.conf"
+    cfg.write_text(textwrap.dedent(f"""\
+        # a small sweep
+        tasks = cartpole-balance, point_mass-easy
+        methods = lambda
+        lams = 0.5
+        seeds = 3
+        root = {tmp_path}/from-config
+        extra = --arch mlp --exp-note "two words"
+        base_args = --keep-control
+        """))
+    p = sh(["bash", SWEEP, "--list", "--config", cfg, "--seeds", "4,5", "--methods", "lambda,base", "--python", PY,
+            "--", "--cuda"])
+    rows = [ln.split("\t") for ln in p.stdout.splitlines()]
+    dirs = [r[0] for r in rows]
+    assert dirs == [f"{tmp_path}/from-config/{t}/{m}/seed{s}" for t in ("cartpole-balance", "point_mass-easy")
+                    for m in ("lambda-0.5", "base") for s in (4, 5)]
+    first = shlex.split(rows[0][1])
+    assert first == [PY, f"{REPO}/sac_lambda.py", "--env", "cartpole-balance", "--seed", "4", "--exp-name", "lambda-0.5",
+                     "--lam", "0.5", "--arch", "mlp", "--exp-note", "two words", "--cuda"]
+    base = shlex.split(rows[2][1])
+    assert base[base.index("--lam"):base.index("--lam") + 3] == ["--lam", "0", "--keep-control"]
+    cfg.write_text("tasks = dog-run\nmethod = pegrad\n")
+    p = sh(["bash", SWEEP, "--list", "--config", cfg], check=False)
+    assert p.returncode == 2 and "unknown key 'method'" in p.stderr and "methods" in p.stderr
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--tasks", "dog-run", "--methods", "pegradd"], "unknown method 'pegradd'; valid choices: pegrad, pcgrad, lambda"),
+    (["--tasks", "dog-run", "--methods", "lambda", "--lams", "0.1,abc"], "bad lambda 'abc'"),
+    (["--tasks", "dog-run", "--methods", "pegrad", "--seeds", "3-1"], "bad seed range '3-1'"),
+    (["--tasks", "dog-run", "--methods", "ppo-pegrad"], "the sweep is empty"),
+    (["--methods", "pegrad"], "no tasks given"),
+    (["--tasks", "dog-run", "--methods", "pegrad", "--jobs", "0"], "--jobs must be a positive integer"),
+    (["--frobnicate"], "unknown option '--frobnicate'"),
+])
+def test_sweep_bad_input_is_one_clear_line(tmp_path, args, msg):
+    p = sh(["bash", SWEEP, "--dry-run", "--root", tmp_path, *args], check=False)
+    assert p.returncode == 2
+    assert p.stderr.count("\n") == 1 and msg in p.stderr, p.stderr
+
+
+# A training script that follows the run-dir contract (DONE, checkpoints/last.pt, --run-dir /
+# --resume) and records what it was asked to do; it trains nothing. It lets the sweep
+# machinery (pool, skip, resume, Slurm requeue) be tested exactly and fast.
+CONTRACT_SCRIPT = r'''
+import json, os, sys, time
+argv = sys.argv[1:]
+def opt(name, default=None):
+    return argv[argv.index(name) + 1] if name in argv else default
+run_dir = opt("--resume") or opt("--run-dir")
+mode = "resume" if "--resume" in argv else "start"
+os.makedirs(os.path.join(run_dir, "checkpoints"), exist_ok=True)
+with open(os.path.join(run_dir, "calls.jsonl"), "a") as f:
+    f.write(json.dumps({"mode": mode, "argv": argv, "t0": time.time(), "pid": os.getpid(),
+                        "restart": os.environ.get("SLURM_RESTART_COUNT")}) + "\n")
+if mode == "start":
+    with open(os.path.join(run_dir, "checkpoints", "last.pt.tmp"), "w") as f:
+        f.write("step 1")
+    os.replace(os.path.join(run_dir, "checkpoints", "last.pt.tmp"), os.path.join(run_dir, "checkpoints", "last.pt"))
+    hold = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(run_dir))), "HOLD-" + opt("--seed"))
+    deadline = time.time() + 60
+    while os.path.exists(hold) and time.time() < deadline:   # "training" until preempted
+        time.sleep(0.1)
+time.sleep(float(os.environ.get("FAKE_TRAIN_SECONDS", "0")))
+if opt("--seed") == os.environ.get("FAKE_FAIL_SEED"):
+    sys.exit(3)
+with open(os.path.join(run_dir, "calls.jsonl"), "a") as f:
+    f.write(json.dumps({"mode": "end", "t1": time.time(), "pid": os.getpid()}) + "\n")
+open(os.path.join(run_dir, "DONE"), "w").close()
+'''
+
+
+@pytest.fixture
+def contract_scripts(tmp_path):
+    d = tmp_path / "scripts_under_test"
+    d.mkdir()
+    for name in ("sac_pegrad.py", "sac_lambda.py", "sac_pcgrad.py", "ppo_pegrad_go2.py"):
+        (d / name).write_text(CONTRACT_SCRIPT)
+    return d
+
+
+def calls(run_dir: Path) -> list[dict]:
+    f = run_dir / "calls.jsonl"
+    return [json.loads(x) for x in f.read_text().splitlines()] if f.exists() else []
+
+
+def test_sweep_local_pool_bounds_parallelism_skips_done_and_resumes(tmp_path, contract_scripts):
+    root = tmp_path / "sw"
+    base = ["bash", SWEEP, "--tasks", "cartpole-balance", "--methods", "pegrad,pcgrad", "--seeds", "1,2",
+            "--root", root, "--python", PY, "--script-dir", contract_scripts]
+    # an interrupted run: it has a checkpoint but no DONE
+    interrupted = root / "cartpole-balance" / "pcgrad" / "seed2"
+    (interrupted / "checkpoints").mkdir(parents=True)
+    (interrupted / "checkpoints" / "last.pt").write_text("step 1")
+    env = dict(ENV, FAKE_TRAIN_SECONDS="0.3")
+    p = sh([*base, "--jobs", "1"], env=env)
+    assert "4 run(s) executed, 0 skipped (DONE), 0 failed" in p.stdout
+    dirs = [root / "cartpole-balance" / m / f"seed{s}" for m in ("pegrad", "pcgrad") for s in (1, 2)]
+    spans = []
+    for d in dirs:
+        c = calls(d)
+        assert (d / "DONE").exists() and [x["mode"] for x in c] == (["resume", "end"] if d == interrupted else ["start", "end"])
+        assert c[0]["argv"][-2:] == (["--resume", str(d)] if d == interrupted else ["--run-dir", str(d)])
+        assert (Path(f"{d}.log")).exists()
+        spans.append((c[0]["t0"], c[-1]["t1"]))
+    spans.sort()
+    assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:])), "--jobs 1 must run one at a time"
+    # everything DONE: a second sweep runs nothing
+    p = sh([*base, "--jobs", "2"], env=env)
+    assert "0 run(s) executed, 4 skipped (DONE), 0 failed" in p.stdout
+    assert all(len(calls(d)) == 2 for d in dirs)
+
+
+def test_sweep_local_pool_runs_in_parallel_and_reports_failures(tmp_path, contract_scripts):
+    root = tmp_path / "sw"
+    env = dict(ENV, FAKE_TRAIN_SECONDS="1.0", FAKE_FAIL_SEED="2")
+    p = sh(["bash", SWEEP, "--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1-3", "--jobs", "3",
+            "--root", root, "--python", PY, "--script-dir", contract_scripts], env=env, check=False)
+    assert p.returncode == 1
+    assert "3 run(s) executed, 0 skipped (DONE), 1 failed" in p.stdout
+    assert f"{root}/cartpole-balance/pegrad/seed2 (exit 3" in p.stderr
+    spans = [(calls(root / "cartpole-balance" / "pegrad" / f"seed{s}")[0]["t0"]) for s in (1, 2, 3)]
+    assert max(spans) - min(spans) < 0.9, "--jobs 3 must start the three runs together"
+    assert not (root / "cartpole-balance" / "pegrad" / "seed2" / "DONE").exists()
+    assert (root / "cartpole-balance" / "pegrad" / "seed3" / "DONE").exists()
+
+
+# ============================================================================ tiny real SAC sweep
+@pytest.fixture(scope="module")
+def tiny_sac_sweep(tmp_path_factory):
+    if not HAVE_SAC:
+        pytest.skip("sac_pegrad.py is not in the tree yet (lead's issue-7 part)")
+    root = tmp_path_factory.mktemp("tiny_sac") / "sw"
+    cmd = ["bash", SWEEP, "--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1,2", "--jobs", "2",
+           "--root", root, "--python", PY, "--", *TINY_SAC]
+    t0 = time.perf_counter()
+    first = sh(cmd, timeout=600, check=False)
+    return root, cmd, first, time.perf_counter() - t0
+
+
+@needs_sac
+def test_tiny_real_sweep_completes_and_rerun_skips(tiny_sac_sweep):
+    root, cmd, first, _ = tiny_sac_sweep
+    dirs = [root / "cartpole-balance" / "pegrad" / f"seed{s}" for s in (1, 2)]
+    assert first.returncode == 0, first.stdout + first.stderr + "".join(Path(f"{d}.log").read_text() for d in dirs
+                                                                       if Path(f"{d}.log").exists())
+    assert "2 run(s) executed, 0 skipped (DONE), 0 failed" in first.stdout
+    for d in dirs:
+        assert (d / "DONE").exists() and (d / "checkpoints" / "last.pt").exists()
+        assert list(d.glob("events.out.tfevents.*"))
+    logs = [Path(f"{d}.log").read_text() for d in dirs]
+    again = sh(cmd, timeout=120)
+    assert "0 run(s) executed, 2 skipped (DONE), 0 failed" in again.stdout
+    assert [Path(f"{d}.log").read_text() for d in dirs] == logs, "a skipped run must not be started"
+
+
+# ============================================================================ Slurm
+@pytest.fixture(scope="module")
+def slurm():
+    """The local single-node Slurm of scripts/ci/start_slurm.sh (started here if .ci/run has not)."""
+    starter = REPO / "scripts" / "ci" / "start_slurm.sh"
+    conf = os.environ.get("PEGRAD_SLURM_DIR", "/tmp/pegrad-slurm") + "/slurm.conf"
+    env = dict(ENV, SLURM_CONF=conf)
+    try:
+        was_up = "is UP" in subprocess.run(["scontrol", "ping"], capture_output=True, text=True, env=env,
+                                           timeout=10).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        was_up = False
+    p = subprocess.run(["bash", str(starter)], capture_output=True, text=True, timeout=120)
+    if p.returncode != 0:
+        pytest.skip(f"no local Slurm: {(p.stderr.strip().splitlines() or ['start_slurm.sh failed'])[-1]}")
+    yield env
+    if not was_up:  # leave the machine as we found it
+        subprocess.run(["bash", str(starter), "--stop"], capture_output=True, timeout=60)
+
+
+def submit(env, args) -> tuple[str, Path]:
+    p = sh(["bash", SWEEP_SLURM, *args], env=env)
+    line = [ln for ln in p.stdout.splitlines() if "submitted array job" in ln]
+    assert line, p.stdout + p.stderr
+    jobid = line[0].split("submitted array job ")[1].split()[0]
+    jobdir = Path(p.stdout.split(" -> ")[1].split("/job.sbatch")[0])
+    return jobid, jobdir
+
+
+def wait_for(pred, timeout, what, poll=0.3):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return
+        time.sleep(poll)
+    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+
+
+def squeue(env, jobid) -> list[str]:
+    """The array's tasks still in the queue ("ID STATE" lines); retried while squeue fails."""
+    for _ in range(6):
+        p = sh(["squeue", "-h", "-r", "-j", jobid, "-o", "%i %T"], env=env, check=False)
+        if p.returncode == 0:
+            return [ln for ln in p.stdout.splitlines() if ln.strip()]
+        time.sleep(0.5)
+    if "Invalid job id" in p.stderr:  # purged: no longer in the queue
+        return []
+    raise AssertionError(f"squeue keeps failing: {p.stderr}")
+
+
+def test_slurm_array_requeue_resumes_from_checkpoint(tmp_path, slurm, contract_scripts):
+    root = tmp_path / "sw"
+    root.mkdir()
+    (root / "HOLD-1").write_text("")  # run seed1 "trains" until it is preempted
+    args = ["--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1,2", "--root", root, "--python", PY,
+            "--script-dir", contract_scripts]
+    jobid, jobdir = submit(slurm, args)
+    try:
+        assert (jobdir / "runs.tsv").read_text().count("\n") == 2
+        d1, d2 = (root / "cartpole-balance" / "pegrad" / f"seed{s}" for s in (1, 2))
+        wait_for(lambda: (d2 / "DONE").exists(), 60, "array task 1 to finish")
+        wait_for(lambda: (d1 / "checkpoints" / "last.pt").exists() and calls(d1), 60, "array task 0 to checkpoint")
+        assert not (d1 / "DONE").exists()
+        # preempt array task 0: Slurm kills it and puts it back in the queue
+        sh(["scontrol", "requeue", f"{jobid}_0"], env=slurm)
+        # (HOLD-1 stays: only a "start" holds, so the run ends only if the requeue resumes it)
+        # a requeued job waits ~2 min before it is eligible again: once it is pending, let it start now
+
+        def resumed():
+            if (d1 / "DONE").exists():
+                return True
+            if any(x.startswith(f"{jobid}_0 PENDING") for x in squeue(slurm, jobid)):
+                sh(["scontrol", "update", f"jobid={jobid}_0", "StartTime=now"], env=slurm, check=False)
+            return False
+
+        wait_for(resumed, 90, "the requeued task to resume and finish", poll=0.5)
+        try:
+            wait_for(lambda: not squeue(slurm, jobid), 30, "the array job to leave the queue")
+        except AssertionError as e:
+            raise AssertionError(f"{e}: {squeue(slurm, jobid)}") from None
+    finally:
+        subprocess.run(["scancel", jobid], env=slurm, capture_output=True)
+    c1, c2 = calls(d1), calls(d2)
+    out0 = (jobdir / f"{jobid}_0.out").read_text()
+    assert [x["mode"] for x in c2] == ["start", "end"]
+    assert [x["mode"] for x in c1] == ["start", "resume", "end"], (c1, out0)
+    assert c1[0]["argv"][-2:] == ["--run-dir", str(d1)] and c1[1]["argv"][-2:] == ["--resume", str(d1)]
+    assert c1[0]["restart"] in (None, "0") and c1[1]["restart"] == "1"
+    assert (d1 / "DONE").exists() and (d2 / "DONE").exists()
+    assert "DUE TO JOB REQUEUE" in out0 and "array task 0 exit 0" in out0
+    # resubmitting a finished sweep submits nothing
+    p = sh(["bash", SWEEP_SLURM, *args], env=slurm)
+    assert "every run is DONE, nothing to submit" in p.stdout
+
+
+@needs_sac
+def test_slurm_tiny_real_sac_array(tmp_path, slurm):
+    root = tmp_path / "sw"
+    jobid, jobdir = submit(slurm, ["--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1,2",
+                                   "--root", root, "--python", PY, "--", *TINY_SAC])
+    try:
+        wait_for(lambda: not squeue(slurm, jobid), 300, "the 2-task array to finish", poll=1.0)
+    finally:
+        subprocess.run(["scancel", jobid], env=slurm, capture_output=True)
+    for s in (1, 2):
+        d = root / "cartpole-balance" / "pegrad" / f"seed{s}"
+        out = (jobdir / f"{jobid}_{s - 1}.out").read_text()
+        assert (d / "DONE").exists(), out + (Path(f"{d}.log").read_text() if Path(f"{d}.log").exists() else "")
+        assert f"array task {s - 1} exit 0" in out
+        assert (d / "checkpoints" / "last.pt").exists() and list(d.glob("events.out.tfevents.*"))
+
+
+# ============================================================================ plot.py
+def write_events(run_dir: Path, scalars: dict[str, list[tuple[int, float]]]):
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+
+    torch.set_num_threads(1)
+    w = SummaryWriter(str(run_dir))
+    for tag, pts in scalars.items():
+        for step, v in pts:
+            w.add_scalar(tag, v, step)
+    w.close()
+
+
+# known values, exactly representable in float32 (TensorBoard stores scalars as float32)
+KNOWN = {  # method -> seed -> [(step, eval/return, eval/energy_per_step)]
+    "base": {1: [(1000, 100.0, 10.0), (2000, 300.0, 12.0), (3000, 250.0, 11.0)],
+             2: [(1000, 120.0, 9.0), (2000, 280.0, 14.0), (3000, 290.0, 13.0)]},
+    "lambda-0.1": {1: [(1000, 80.0, 6.0), (2000, 200.0, 6.5), (3000, 210.0, 7.0)],
+                   2: [(1000, 90.0, 5.0), (2000, 230.0, 6.0), (3000, 220.0, 5.5)]},
+    "pegrad": {1: [(1000, 110.0, 5.0), (2000, 310.0, 6.0), (3000, 305.0, 5.5)],
+               2: [(1000, 100.0, 5.25), (2000, 260.0, 6.25), (3000, 295.0, 6.75)],
+               3: [(1000, 90.0, 4.75), (2000, 270.0, 5.75), (3000, 280.0, 6.5)]},
+}
+
+
+@pytest.fixture(scope="module")
+def plot_sweep(tmp_path_factory):
+    root = tmp_path_factory.mktemp("plot") / "sw"
+    for method, seeds in KNOWN.items():
+        for seed, pts in seeds.items():
+            write_events(root / "walker-walk" / method / f"seed{seed}", {
+                "eval/return": [(s, r) for s, r, _ in pts],
+                "eval/energy_per_step": [(s, e) for s, _, e in pts],
+                "charts/episodic_return": [(s - 500, r - 50) for s, r, _ in pts],
+            })
+    return root
+
+
+def read_summary(path: Path) -> dict:
+    with open(path) as f:
+        return {(r["task"], r["method"]): r for r in csv.DictReader(f)}
+
+
+@pytest.mark.parametrize("select", ["best", "final"])
+def test_plot_figures_and_table_equal_the_known_values(plot_sweep, tmp_path, select):
+    out = tmp_path / "fig"
+    p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--select", select, "--n-boot", "2000"])
+    for kind in ("pareto", "return", "energy"):
+        for ext in ("png", "pdf"):
+            f = out / f"{kind}_walker-walk.{ext}"
+            assert f.is_file() and f.stat().st_size > 5000, f
+    assert (out / "pareto_walker-walk.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "pareto_walker-walk.pdf").read_bytes()[:5] == b"%PDF-"
+    rows = read_summary(out / "summary.csv")
+    assert set(rows) == {("walker-walk", m) for m in KNOWN}
+
+    def chosen(pts):
+        if select == "final":
+            return pts[-1][1], pts[-1][2]
+        i = int(np.argmax([r for _, r, _ in pts]))
+        return pts[i][1], pts[i][2]
+
+    energy = {}
+    for method, seeds in KNOWN.items():
+        rs, es = zip(*(chosen(pts) for pts in seeds.values()))
+        row = rows[("walker-walk", method)]
+        assert int(row["n_seeds"]) == len(seeds)
+        assert float(row["return_mean"]) == pytest.approx(np.mean(rs), rel=1e-12)
+        assert float(row["energy_mean"]) == pytest.approx(np.mean(es), rel=1e-12)
+        m, lo, hi = bootstrap_ci(es, n_boot=2000)
+        assert (float(row["energy_ci_low"]), float(row["energy_ci_high"])) == pytest.approx((lo, hi))
+        energy[method] = np.mean(es)
+    for method in KNOWN:
+        row = rows[("walker-walk", method)]
+        assert row["reference"] == "base"
+        assert float(row["energy_change_pct"]) == pytest.approx(100 * (energy[method] - energy["base"]) / energy["base"])
+    md = (out / "summary.md").read_text()
+    pe = 100 * (energy["pegrad"] - energy["base"]) / energy["base"]
+    assert f"| walker-walk | PEGrad | 3 |" in md and f"{pe:+.1f} %" in md
+    assert md in p.stdout
+
+
+def test_plot_curves_and_resumed_runs(tmp_path):
+    import plot
+
+    # a resumed run: steps 0..400 logged, crash, resumed from the checkpoint at step 200
+    d = tmp_path / "sw" / "cheetah-run" / "pegrad" / "seed1"
+    write_events(d, {"eval/return": [(0, 1.0), (200, 2.0), (400, 99.0)]})
+    time.sleep(0.05)
+    write_events(d, {"eval/return": [(200, 2.0), (400, 4.0), (600, 6.0)],
+                     "eval/energy_per_step": [(200, 1.0), (400, 1.0), (600, 1.0)]})
+    run = plot.find_runs([tmp_path / "sw"])[0]
+    run.scalars = plot.read_scalars(run.path)
+    steps, vals = run.scalars["eval/return"]
+    assert steps.tolist() == [0, 200, 400, 600] and vals.tolist() == [1.0, 2.0, 4.0, 6.0]
+    assert plot.select_point(run, "best", "per_step", 10) == (6.0, 1.0, 600)
+    # curves of seeds on a common grid, where every seed has data
+    r1, r2 = (plot.Run(Path(f"s{i}"), "t", "m", i) for i in (1, 2))
+    r1.scalars = {"eval/return": (np.array([0, 100, 200]), np.array([0.0, 10.0, 20.0]))}
+    r2.scalars = {"eval/return": (np.array([50, 150, 250]), np.array([5.0, 15.0, 25.0]))}
+    grid, ys = plot.curves([r1, r2], ("eval/return",), 4, 1)
+    assert grid.tolist() == [50.0, 100.0, 150.0, 200.0]
+    assert ys.tolist() == [[5.0, 10.0, 15.0, 20.0], [5.0, 10.0, 15.0, 20.0]]
+    assert plot._identify(Path("/x/dog-run__pegrad__3__1700000000"), Path("/x")) == ("dog-run", "pegrad", 3)
+
+
+def test_plot_bad_input_is_one_line(tmp_path, plot_sweep):
+    p = sh([PY, REPO / "scripts" / "plot.py", tmp_path], check=False)
+    assert p.returncode == 1 and p.stderr.strip().count("\n") == 0 and "no TensorBoard event files" in p.stderr
+    p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--tasks", "dog-run", "--no-figures"], check=False)
+    assert p.returncode == 1 and "task(s) dog-run not found; found: walker-walk" in p.stderr
+
+
+# ============================================================================ evaluate.py
+LINEAR_POLICY = '''
+import numpy as np
+def load_policy(ckpt, device="cpu"):
+    w = np.asarray(ckpt["weights"], dtype=np.float32)
+    return lambda obs: np.tanh(obs @ w)
+'''
+
+
+def linear_checkpoint(tmp_path) -> Path:
+    """A checkpoint of the contract's shape whose 'script' is a small linear policy module."""
+    import torch
+
+    (tmp_path / "linear_policy.py").write_text(LINEAR_POLICY)
+    ckpt = {"script": "linear_policy", "args": {"energy": "abs_torque", "env": "cartpole-balance"},
+            "global_step": 4321, "env_id": "cartpole-balance", "env_options": {},
+            "weights": np.linspace(-0.5, 0.5, 5, dtype=np.float32).reshape(5, 1)}
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    torch.save(ckpt, run / "checkpoints" / "last.pt")
+    return run
+
+
+EVAL_COLUMNS = ["episode", "return", "length", "energy_abs_torque_per_step", "energy_mech_power_per_step",
+                "energy_abs_torque_total", "energy_mech_power_total"]
+
+
+def test_evaluate_writes_csv_and_json_that_match_a_direct_rollout(tmp_path):
+    import envs
+
+    run = linear_checkpoint(tmp_path)
+    env = dict(ENV, PYTHONPATH=str(tmp_path))
+    p = sh([PY, REPO / "scripts" / "evaluate.py", run, "--episodes", "2", "--max-steps", "150", "--seed", "5",
+            "--out", tmp_path / "res", "--n-boot", "1000"], env=env)
+    with open(tmp_path / "res.csv") as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames == EVAL_COLUMNS
+        rows = list(reader)
+    assert len(rows) == 2
+    # the same episodes by hand
+    w = np.linspace(-0.5, 0.5, 5, dtype=np.float32).reshape(5, 1)
+    e = envs.make_env("cartpole-balance", seed=5)
+    obs, _ = e.reset()
+    for row in rows:
+        ret = ea = em = 0.0
+        for n in range(1, 151):
+            obs, r, term, trunc, info = e.step(np.tanh(obs[None] @ w)[0])
+            ret += r
+            ea += info["energy_abs_torque"]
+            em += info["energy_mech_power"]
+            if term or trunc:
+                break
+        obs, _ = e.reset()
+        assert int(row["length"]) == n == 150
+        assert float(row["return"]) == pytest.approx(ret, rel=1e-12)
+        assert float(row["energy_abs_torque_per_step"]) == pytest.approx(ea / n, rel=1e-12)
+        assert float(row["energy_mech_power_per_step"]) == pytest.approx(em / n, rel=1e-12)
+        assert float(row["energy_abs_torque_total"]) == pytest.approx(ea, rel=1e-12)
+    res = json.loads((tmp_path / "res.json").read_text())
+    assert res["env_id"] == "cartpole-balance" and res["global_step"] == 4321 and res["episodes"] == 2
+    m = res["metrics"]["return"]
+    vals = [float(r["return"]) for r in rows]
+    assert m["mean"] == pytest.approx(np.mean(vals))
+    assert (m["ci95_low"], m["ci95_high"]) == pytest.approx(bootstrap_ci(vals, n_boot=1000)[1:])
+    assert "energy_abs_torque_per_step" in p.stdout and "[95% bootstrap CI]" in p.stdout.replace("mean [", "[")
+
+
+def test_evaluate_missing_or_corrupt_checkpoint_is_one_line(tmp_path):
+    ev = REPO / "scripts" / "evaluate.py"
+    (tmp_path / "bad.pt").write_bytes(b"\x80\x02not a checkpoint")
+    (tmp_path / "empty").mkdir()
+    cases = [(tmp_path / "nope.pt", "not found"), (tmp_path / "bad.pt", "corrupt or not a torch.save file"),
+             (tmp_path / "empty", "no checkpoint in")]
+    import torch
+
+    torch.save({"script": "x"}, tmp_path / "partial.pt")
+    cases.append((tmp_path / "partial.pt", "lacks args, global_step, env_id, env_options"))
+    for path, msg in cases:
+        p = sh([PY, ev, path], check=False)
+        assert p.returncode == 1, p.stderr
+        assert p.stderr.count("\n") == 1 and p.stderr.startswith("evaluate.py: ") and msg in p.stderr, p.stderr
+
+
+def test_evaluate_video(tmp_path):
+    run = linear_checkpoint(tmp_path)
+    env = dict(ENV, PYTHONPATH=str(tmp_path))
+    env.pop("MUJOCO_GL", None)
+    p = sh([PY, REPO / "scripts" / "evaluate.py", run, "--episodes", "1", "--max-steps", "20", "--video",
+            tmp_path / "v.mp4", "--video-size", "64x96", "--out", tmp_path / "res", "--quiet"], env=env, check=False)
+    if p.returncode != 0:
+        assert p.stderr.count("\n") == 1 and "none works here" in p.stderr, p.stderr
+        pytest.skip(f"no OpenGL here: {p.stderr.strip()}")
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(tmp_path / "v.mp4"))
+    meta = next(reader)
+    frames = [np.frombuffer(f, np.uint8) for f in reader]
+    assert meta["size"] == (96, 64) and len(frames) == 21  # the first observation + 20 steps
+    assert float(np.std(frames[0])) > 1.0  # a rendered scene, not a blank frame
+    # a backend that does not exist: one clear line
+    p = sh([PY, REPO / "scripts" / "evaluate.py", run, "--video", tmp_path / "w.mp4"],
+           env=dict(env, MUJOCO_GL="no-such-gl"), check=False)
+    assert p.returncode == 1 and p.stderr.count("\n") == 1 and "OpenGL backend" in p.stderr
+
+
+@needs_sac
+def test_evaluate_tiny_sac_checkpoint(tiny_sac_sweep, tmp_path):
+    root, _, first, _ = tiny_sac_sweep
+    assert first.returncode == 0, first.stderr
+    run = root / "cartpole-balance" / "pegrad" / "seed1"
+    p = sh([PY, REPO / "scripts" / "evaluate.py", run, "--episodes", "2", "--max-steps", "50", "--out",
+            tmp_path / "res", "--quiet"])
+    with open(tmp_path / "res.csv") as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames == EVAL_COLUMNS
+        rows = list(reader)
+    assert len(rows) == 2 and all(int(r["length"]) == 50 for r in rows)
+    assert all(float(r["energy_abs_torque_per_step"]) > 0 for r in rows)
+    res = json.loads((tmp_path / "res.json").read_text())
+    assert res["script"] == "sac_pegrad" and res["env_id"] == "cartpole-balance" and res["global_step"] > 0
+    assert "sac_pegrad on cartpole-balance" in p.stdout
