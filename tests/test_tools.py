@@ -341,12 +341,15 @@ def squeue(env, jobid) -> list[str]:
     raise AssertionError(f"squeue keeps failing: {p.stderr}")
 
 
-def test_slurm_array_requeue_resumes_from_checkpoint(tmp_path, slurm, contract_scripts):
+@pytest.mark.parametrize("how", ["preempt", "time-limit"])
+def test_slurm_array_requeue_resumes_from_checkpoint(tmp_path, slurm, contract_scripts, how):
+    """A preempted array task (scontrol requeue), or one warned of its time limit (the USR1 that
+    --time's --signal=B:USR1@120 sends, delivered here by scancel), runs again and resumes."""
     root = tmp_path / "sw"
     root.mkdir()
     (root / "HOLD-1").write_text("")  # run seed1 "trains" until it is preempted
     args = ["--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1,2", "--root", root, "--python", PY,
-            "--script-dir", contract_scripts]
+            "--script-dir", contract_scripts] + (["--time", "30:00"] if how == "time-limit" else [])
     jobid, jobdir = submit(slurm, args)
     try:
         assert (jobdir / "runs.tsv").read_text().count("\n") == 2
@@ -355,7 +358,10 @@ def test_slurm_array_requeue_resumes_from_checkpoint(tmp_path, slurm, contract_s
         wait_for(lambda: (d1 / "checkpoints" / "last.pt").exists() and calls(d1), 60, "array task 0 to checkpoint")
         assert not (d1 / "DONE").exists()
         # preempt array task 0: Slurm kills it and puts it back in the queue
-        sh(["scontrol", "requeue", f"{jobid}_0"], env=slurm)
+        if how == "preempt":
+            sh(["scontrol", "requeue", f"{jobid}_0"], env=slurm)
+        else:
+            sh(["scancel", "--batch", "--signal=USR1", f"{jobid}_0"], env=slurm)
         # (HOLD-1 stays: only a "start" holds, so the run ends only if the requeue resumes it)
         # a requeued job waits ~2 min before it is eligible again: once it is pending, let it start now
 
@@ -381,6 +387,8 @@ def test_slurm_array_requeue_resumes_from_checkpoint(tmp_path, slurm, contract_s
     assert c1[0]["restart"] in (None, "0") and c1[1]["restart"] == "1"
     assert (d1 / "DONE").exists() and (d2 / "DONE").exists()
     assert "DUE TO JOB REQUEUE" in out0 and "array task 0 exit 0" in out0
+    if how == "time-limit":
+        assert "time limit near, requeueing" in out0
     # resubmitting a finished sweep submits nothing
     p = sh(["bash", SWEEP_SLURM, *args], env=slurm)
     assert "every run is DONE, nothing to submit" in p.stdout
