@@ -24,12 +24,16 @@ import importlib
 import gymnasium as gym
 
 from envs.energy import ENERGY_MODES, EnergyError, EnergyMeter, check_energy_mode
+from envs.snapshot import env_state, restore_env
 from envs.wrappers import RecordEpisodeStatistics
 
 __all__ = [
+    "DMC_ENVS",
     "ENERGY_MODES",
     "PAPER_TASKS",
     "EnvError",
+    "env_state",
+    "restore_env",
     "EnergyMeter",
     "RecordEpisodeStatistics",
     "list_envs",

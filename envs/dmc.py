@@ -90,7 +90,7 @@ class DMCEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         obs = self._task.get_observation(self._physics)
-        return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in obs.values()])
+        return np.concatenate([np.ravel(v) for v in obs.values()]).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is None and self._seed is not None:
@@ -98,13 +98,17 @@ class DMCEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._task._random = np.random.RandomState(int(self.np_random.integers(2**31 - 1)))
-        ts = self._env.reset()
+        self._env.reset()
+        # dm_control leaves some velocity-stage fields (actuator_velocity) stale after a reset;
+        # recompute every derived quantity from the state so the first substep's power is right.
+        mujoco.mj_forward(self._model, self._data)
         self._steps = 0
         self.meter.reset()
         return self._obs(), {}
 
     def step(self, action):
-        ctrl = self._act_mid + self._act_scale * np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        a = np.minimum(np.maximum(np.asarray(action, dtype=np.float64), -1.0), 1.0)
+        ctrl = self._act_mid + self._act_scale * a
         physics, model, data, meter = self._physics, self._model, self._data, self.meter
         self._task.before_step(ctrl, physics)
         # Same call sequence as dm_control's legacy Physics.step(n), one substep at a time.
@@ -131,6 +135,31 @@ class DMCEnv(gym.Env):
             info["discount"] = float(discount)
         self._env._reset_next_step = terminated or truncated
         return self._obs(), reward, terminated, truncated, info
+
+    # ------------------------------------------------------- checkpointing
+    def get_state(self) -> dict:
+        """Everything needed to continue this episode exactly (see :mod:`envs.snapshot`)."""
+        spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+        buf = np.empty(mujoco.mj_stateSize(self._model, spec))
+        mujoco.mj_getState(self._model, self._data, buf, spec)
+        task_attrs = {k: v for k, v in vars(self._task).items()
+                      if k != "_random" and isinstance(v, (bool, int, float, np.ndarray))}
+        return {
+            "mj_state": buf, "task_random": self._task.random.get_state(), "task_attrs": task_attrs,
+            "np_random": None if self._np_random is None else self._np_random.bit_generator.state,
+            "steps": self._steps, "seed": self._seed, "reset_next": self._env._reset_next_step,
+        }
+
+    def set_state(self, st: dict) -> None:
+        mujoco.mj_setState(self._model, self._data, st["mj_state"], int(mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_step1(self._model, self._data)  # position/velocity stages, as after a step; keeps warm start
+        self._task._random.set_state(st["task_random"])
+        for k, v in st["task_attrs"].items():
+            setattr(self._task, k, v)
+        if st["np_random"] is not None:
+            self.np_random.bit_generator.state = st["np_random"]
+        self._steps, self._seed, self._env._reset_next_step = st["steps"], st["seed"], st["reset_next"]
+        self.meter.reset()
 
     def render(self):
         h, w = self._render_size
