@@ -37,9 +37,10 @@
 # A run whose dir has DONE is skipped; one with checkpoints/last.pt is resumed with
 # "--resume RUN_DIR" in place of "--run-dir RUN_DIR"; the others start. Each run's output is
 # appended to RUN_DIR.log. Methods: pegrad -> sac_pegrad.py, pcgrad -> sac_pcgrad.py,
-# lambda -> sac_lambda.py --lam X, base -> sac_lambda.py --lam 0 plus base_args (HumanoidBench's
-# Base keeps the env's own control term: put the env option that does it in base_args),
+# lambda -> sac_lambda.py --lam X, base -> sac_lambda.py --lam 0 (see below),
 # ppo-M -> ppo_pegrad_go2.py --method M (PPO runs pair with go2-* tasks only, SAC runs with any).
+# base is the paper's Base: lambda 0, and on the h1-* tasks --small-control (HumanoidBench's own
+# control term stays in the reward); base_args (config) adds further args to the base runs.
 # Exit status: 0 when every run finished (or was skipped), 1 when a run failed, 2 on bad usage.
 set -uo pipefail
 shopt -s extglob
@@ -197,7 +198,8 @@ expand_runs() {
         pegrad) variants=("pegrad|sac_pegrad.py|") ;;
         pcgrad) variants=("pcgrad|sac_pcgrad.py|") ;;
         lambda) for v in "${lams[@]}"; do variants+=("lambda-$v|sac_lambda.py|--lam"$'\x1f'"$v"); done ;;
-        base) spec="--lam"$'\x1f'"0"; for v in "${BASE_ARGS[@]}"; do spec+=$'\x1f'"$v"; done
+        base) spec="--lam"$'\x1f'"0"; [[ "$t" == h1-* ]] && spec+=$'\x1f'"--small-control"
+              for v in "${BASE_ARGS[@]}"; do spec+=$'\x1f'"$v"; done
               variants=("base|sac_lambda.py|$spec") ;;
         ppo-pegrad) variants=("ppo-pegrad|ppo_pegrad_go2.py|--method"$'\x1f'"pegrad") ;;
         ppo-pegrad-chain) variants=("ppo-pegrad-chain|ppo_pegrad_go2.py|--method"$'\x1f'"pegrad-chain") ;;

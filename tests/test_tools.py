@@ -32,8 +32,9 @@ ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONDONTWRITE
 HAVE_SAC = (REPO / "sac_pegrad.py").is_file()
 needs_sac = pytest.mark.skipif(not HAVE_SAC, reason="sac_pegrad.py is not in the tree yet (lead's issue-7 part)")
 # the smallest sac_pegrad.py run that reaches gradient steps and writes its checkpoints
-TINY_SAC = ["--arch", "mlp", "--hidden-dim", "32", "--batch-size", "32", "--total-timesteps", "300",
-            "--learning-starts", "100", "--eval-every", "0", "--checkpoint-every", "200"]
+TINY_SAC = ["--arch", "mlp", "--hidden-dim", "32", "--batch-size", "32", "--buffer-size", "1000",
+            "--total-timesteps", "300", "--learning-starts", "100", "--eval-every", "0", "--eval-episodes", "1",
+            "--checkpoint-every", "200", "--no-cuda"]
 
 
 def sh(args, check=True, timeout=120, env=None, **kw):
@@ -116,7 +117,7 @@ def test_sweep_dry_run_expands_tasks_methods_lambdas_seeds(tmp_path):
                 "pegrad": [("sac_pegrad.py", "pegrad", [])],
                 "pcgrad": [("sac_pcgrad.py", "pcgrad", [])],
                 "lambda": [("sac_lambda.py", f"lambda-{v}", ["--lam", v]) for v in ("0.01", "0.1")],
-                "base": [("sac_lambda.py", "base", ["--lam", "0"])],
+                "base": [("sac_lambda.py", "base", ["--lam", "0"] + (["--small-control"] if task == "h1-walk" else []))],
                 "ppo-penalty": [("ppo_pegrad_go2.py", f"ppo-penalty-{v}", ["--method", "penalty", "--torque-penalty", v])
                                 for v in ("0", "0.0002")],
                 "ppo-pegrad": [("ppo_pegrad_go2.py", "ppo-pegrad", ["--method", "pegrad"])],
@@ -289,6 +290,24 @@ def test_tiny_real_sweep_completes_and_rerun_skips(tiny_sac_sweep):
     again = sh(cmd, timeout=120)
     assert "0 run(s) executed, 2 skipped (DONE), 0 failed" in again.stdout
     assert [Path(f"{d}.log").read_text() for d in dirs] == logs, "a skipped run must not be started"
+
+
+@needs_sac
+def test_plot_on_the_tiny_real_sweep(tiny_sac_sweep, tmp_path):
+    import re
+
+    root, _, first, _ = tiny_sac_sweep
+    assert first.returncode == 0, first.stderr
+    p = sh([PY, REPO / "scripts" / "plot.py", root, "--out", tmp_path, "--select", "final", "--n-boot", "500"])
+    row = read_summary(tmp_path / "summary.csv")[("cartpole-balance", "pegrad")]
+    assert int(row["n_seeds"]) == 2 and row["seeds"] == "1 2"
+    # the final evaluation the runs printed (2 decimals) is what the table reports
+    printed = []
+    for s in (1, 2):
+        log = Path(f"{root}/cartpole-balance/pegrad/seed{s}.log").read_text()
+        printed.append(float(re.findall(r"eval step=\d+ return=([-\d.]+)", log)[-1]))
+    assert float(row["return_mean"]) == pytest.approx(np.mean(printed), abs=0.01)
+    assert (tmp_path / "pareto_cartpole-balance.png").is_file() and (tmp_path / "energy_cartpole-balance.pdf").is_file()
 
 
 # ============================================================================ Slurm
