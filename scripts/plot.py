@@ -8,7 +8,7 @@ For every task found it draws
         marker per seed, one solid marker per method at the mean; PEGrad is a star);
   (ii)  ``return_<task>``: return vs env steps, mean over seeds with a 95 % bootstrap band;
   (iii) ``energy_<task>``: energy per step vs env steps, same bands;
-as PNG and PDF, and writes ``summary.csv`` and ``summary.md``: return and energy of the
+as PNG and PDF (with several tasks also ``pareto_all``, all Pareto plots in one figure), and writes ``summary.csv`` and ``summary.md``: return and energy of the
 selected policies per task x method (mean and 95 % bootstrap CI over seeds) with the relative
 energy change against the reference run of the task (``base``, else ``lambda-0``; for the PPO
 runs ``ppo-penalty-0``, else ``ppo-lambda-0``).
@@ -85,7 +85,12 @@ def _clean_series(events) -> tuple[np.ndarray, np.ndarray]:
 
 def read_scalars(run_dir: Path) -> dict:
     """All scalars of the event files in ``run_dir`` (not its subfolders)."""
+    import logging
+
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    # its "out of order event.step ... purging" notice on resumed runs: expected here (handled below)
+    logging.getLogger("tensorboard").setLevel(logging.ERROR)
 
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0, "tensors": 0, "histograms": 1,
                                                         "images": 1, "audio": 1, "compressedHistograms": 1})
@@ -263,14 +268,12 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
 
 
-def draw_task(task: str, task_runs: list[Run], points: dict, args, out: Path, written: list[Path]):
-    import matplotlib.pyplot as plt
+def _elabel(args) -> str:
+    return "energy per step (Σ|τ|)" if args.energy == "per_step" else "energy per episode (Σ|τ|)"
 
+
+def pareto_axes(ax, task: str, task_runs: list[Run], points: dict, args):
     methods = method_order({r.method for r in task_runs})
-    elabel = "energy per step (Σ|τ|)" if args.energy == "per_step" else "energy per episode (Σ|τ|)"
-
-    # (i) Pareto: energy vs return
-    fig, ax = plt.subplots(figsize=(5.2, 4.2))
     for m in methods:
         pts = [points[id(r)] for r in task_runs if r.method == m]
         st = style(m, methods)
@@ -280,10 +283,43 @@ def draw_task(task: str, task_runs: list[Run], points: dict, args, out: Path, wr
                    edgecolors="none")
         ax.scatter([np.mean(xs)], [np.mean(ys)], s=st["size"] ** 2 * 1.4, marker=st["marker"], color=st["color"],
                    edgecolors="black", linewidths=0.6, label=f"{method_label(m)} (n={len(pts)})", zorder=3)
-    ax.set_xlabel(elabel)
+    ax.set_xlabel(_elabel(args))
     ax.set_ylabel("return")
-    ax.set_title(f"{task}: {args.select} policies")
+    ax.set_title(f"{task}: {args.select} policies", fontsize=10)
     ax.grid(alpha=0.3)
+
+
+def draw_pareto_grid(runs: list[Run], points: dict, args, out: Path, written: list[Path]):
+    """All tasks' Pareto plots side by side (like the paper's result figures), one legend."""
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r.task for r in runs})
+    cols = min(3, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.6 * rows), squeeze=False)
+    handles = {}
+    for ax, task in zip(axes.flat, tasks):
+        pareto_axes(ax, task, [r for r in runs if r.task == task], points, args)
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab.split(" (n=")[0], h)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(len(handles), 7), fontsize=8,
+               bbox_to_anchor=(0.5, -0.02))
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    _save(fig, out, "pareto_all", written)
+    plt.close(fig)
+
+
+def draw_task(task: str, task_runs: list[Run], points: dict, args, out: Path, written: list[Path]):
+    import matplotlib.pyplot as plt
+
+    methods = method_order({r.method for r in task_runs})
+    elabel = _elabel(args)
+
+    # (i) Pareto: energy vs return
+    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    pareto_axes(ax, task, task_runs, points, args)
     ax.legend(fontsize=7, loc="best")
     _save(fig, out, f"pareto_{_safe(task)}", written)
     plt.close(fig)
@@ -443,6 +479,8 @@ def main(argv=None) -> int:
         matplotlib.use("Agg")
         for task in sorted({r.task for r in runs}):
             draw_task(task, [r for r in runs if r.task == task], points, args, out, written)
+        if len({r.task for r in runs}) > 1:
+            draw_pareto_grid(runs, points, args, out, written)
     print(table)
     print(f"\nplot.py: {len(runs)} runs, {len({r.task for r in runs})} task(s); wrote {len(written)} files to {out}")
     return 0

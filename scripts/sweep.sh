@@ -48,6 +48,8 @@ shopt -s extglob
 SWEEP_SH="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)/$(basename "${BASH_SOURCE[0]}")"
 REPO_ROOT="$(cd "$(dirname "$SWEEP_SH")/.." && pwd)"
 
+# shellcheck disable=SC2034  # the groups are read through ${!name}
+{
 TASK_GROUP_dmc="quadruped-walk,quadruped-run,dog-stand,dog-walk,dog-trot,dog-run"
 TASK_GROUP_h1="h1-stand,h1-walk,h1-run,h1-sit_simple"
 TASK_GROUP_go2="go2-saw"
@@ -55,6 +57,7 @@ TASK_GROUP_paper="$TASK_GROUP_dmc,$TASK_GROUP_h1"
 METHODS_VALID="pegrad pcgrad lambda base ppo-pegrad ppo-lambda ppo-penalty ppo-pegrad-chain"
 METHOD_GROUP_sac="base,lambda,pcgrad,pegrad"
 METHOD_GROUP_ppo="ppo-penalty,ppo-pegrad"
+}
 
 abspath() {  # absolute, normalised path; the path need not exist
   local p="$1"; [[ "$p" == /* ]] || p="$PWD/$p"
@@ -93,7 +96,7 @@ while [[ $# -gt 0 ]]; do
     --partition|--time|--cpus-per-task|--mem|--gres|--account|--max-parallel)
       need "$@"; k="${1#--}"; OPT[slurm_${k//-/_}]="$2"; shift 2 ;;
     --sbatch-arg) need "$@"; SBATCH_ARGS+=("$2"); shift 2 ;;
-    --exec-list) need "$@"; MODE=exec; EXEC_LIST="$2"; shift 2 ;;
+    --exec-list) need "$@"; MODE="exec"; EXEC_LIST="$2"; shift 2 ;;
     --index) need "$@"; EXEC_INDEX="$2"; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     --) shift; EXTRA+=("$@"); break ;;
@@ -228,7 +231,7 @@ expand_runs() {
 # ----------------------------------------------------------------------------- one run
 # run_state DIR -> done | resume | start
 run_state() {
-  if [[ -e "$1/DONE" ]]; then echo done
+  if [[ -e "$1/DONE" ]]; then echo "done"
   elif [[ -f "$1/checkpoints/last.pt" ]]; then echo resume
   else echo start; fi
 }
@@ -247,7 +250,7 @@ full_cmd() {
 exec_run() {
   local base="$1" dir="$2" how="${3:-}" state
   state="$(run_state "$dir")"
-  if [[ "$state" == done ]]; then echo "sweep.sh: skip (DONE) $dir"; return 0; fi
+  if [[ "$state" == "done" ]]; then echo "sweep.sh: skip (DONE) $dir"; return 0; fi
   full_cmd "$base" "$dir"
   mkdir -p "$(dirname "$dir")"
   { echo "# $(date -u +%FT%TZ) sweep.sh: $state on $(hostname -s)${SLURM_JOB_ID:+ (slurm job $SLURM_JOB_ID, restart ${SLURM_RESTART_COUNT:-0})}"
@@ -277,7 +280,7 @@ case "$MODE" in
     exit 0 ;;
   dry)
     for ((i = 0; i < N; i++)); do
-      if [[ "$(run_state "${RUN_DIRS[i]}")" == done ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
+      if [[ "$(run_state "${RUN_DIRS[i]}")" == "done" ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
       full_cmd "${RUN_CMDS[i]}" "${RUN_DIRS[i]}"
       printf '%s\n' "$(printf '%q ' "${CMD[@]}" | sed 's/ $//')"
     done
@@ -290,7 +293,7 @@ case "$MODE" in
     : >"$jobdir/runs.tsv"
     k=0
     for ((i = 0; i < N; i++)); do
-      if [[ "$(run_state "${RUN_DIRS[i]}")" == done ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
+      if [[ "$(run_state "${RUN_DIRS[i]}")" == "done" ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
       printf '%s\t%s\n' "${RUN_DIRS[i]}" "${RUN_CMDS[i]% }" >>"$jobdir/runs.tsv"; k=$((k + 1))
     done
     if (( k == 0 )); then echo "sweep.sh: every run is DONE, nothing to submit"; rm -rf "$jobdir"; exit 0; fi
@@ -366,7 +369,7 @@ reap() {  # wait until at least one run has ended, and record the ones that have
 for ((i = 0; i < N; i++)); do
   dir="${RUN_DIRS[i]}"
   state="$(run_state "$dir")"
-  if [[ "$state" == done ]]; then echo "sweep.sh: skip (DONE) $dir"; skipped=$((skipped + 1)); continue; fi
+  if [[ "$state" == "done" ]]; then echo "sweep.sh: skip (DONE) $dir"; skipped=$((skipped + 1)); continue; fi
   while (( ${#PID_DIR[@]} >= JOBS )); do reap; done
   echo "sweep.sh: $state $dir"
   { exec_run "${RUN_CMDS[i]}" "$dir"; echo $? >"$STATUS_DIR/$BASHPID"; } &

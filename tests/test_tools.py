@@ -455,16 +455,22 @@ KNOWN = {  # method -> seed -> [(step, eval/return, eval/energy_per_step)]
 }
 
 
+KNOWN2 = {"base": {1: [(500, 40.0, 2.0), (1000, 60.0, 3.0)]},  # a second task: one seed per method
+          "pegrad": {1: [(500, 50.0, 1.5), (1000, 45.0, 1.0)]}}
+TASKS_KNOWN = {"walker-walk": KNOWN, "cheetah-run": KNOWN2}
+
+
 @pytest.fixture(scope="module")
 def plot_sweep(tmp_path_factory):
     root = tmp_path_factory.mktemp("plot") / "sw"
-    for method, seeds in KNOWN.items():
-        for seed, pts in seeds.items():
-            write_events(root / "walker-walk" / method / f"seed{seed}", {
-                "eval/return": [(s, r) for s, r, _ in pts],
-                "eval/energy_per_step": [(s, e) for s, _, e in pts],
-                "charts/episodic_return": [(s - 500, r - 50) for s, r, _ in pts],
-            })
+    for task, known in TASKS_KNOWN.items():
+        for method, seeds in known.items():
+            for seed, pts in seeds.items():
+                write_events(root / task / method / f"seed{seed}", {
+                    "eval/return": [(s, r) for s, r, _ in pts],
+                    "eval/energy_per_step": [(s, e) for s, _, e in pts],
+                    "charts/episodic_return": [(s - 500, r - 50) for s, r, _ in pts],
+                })
     return root
 
 
@@ -477,14 +483,16 @@ def read_summary(path: Path) -> dict:
 def test_plot_figures_and_table_equal_the_known_values(plot_sweep, tmp_path, select):
     out = tmp_path / "fig"
     p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--select", select, "--n-boot", "2000"])
-    for kind in ("pareto", "return", "energy"):
-        for ext in ("png", "pdf"):
-            f = out / f"{kind}_walker-walk.{ext}"
-            assert f.is_file() and f.stat().st_size > 5000, f
+    for task in TASKS_KNOWN:
+        for kind in ("pareto", "return", "energy"):
+            for ext in ("png", "pdf"):
+                f = out / f"{kind}_{task}.{ext}"
+                assert f.is_file() and f.stat().st_size > 5000, f
+    assert (out / "pareto_all.png").is_file() and (out / "pareto_all.pdf").is_file()
     assert (out / "pareto_walker-walk.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "pareto_walker-walk.pdf").read_bytes()[:5] == b"%PDF-"
     rows = read_summary(out / "summary.csv")
-    assert set(rows) == {("walker-walk", m) for m in KNOWN}
+    assert set(rows) == {(t, m) for t, known in TASKS_KNOWN.items() for m in known}
 
     def chosen(pts):
         if select == "final":
@@ -492,23 +500,25 @@ def test_plot_figures_and_table_equal_the_known_values(plot_sweep, tmp_path, sel
         i = int(np.argmax([r for _, r, _ in pts]))
         return pts[i][1], pts[i][2]
 
-    energy = {}
-    for method, seeds in KNOWN.items():
-        rs, es = zip(*(chosen(pts) for pts in seeds.values()))
-        row = rows[("walker-walk", method)]
-        assert int(row["n_seeds"]) == len(seeds)
-        assert float(row["return_mean"]) == pytest.approx(np.mean(rs), rel=1e-12)
-        assert float(row["energy_mean"]) == pytest.approx(np.mean(es), rel=1e-12)
-        m, lo, hi = bootstrap_ci(es, n_boot=2000)
-        assert (float(row["energy_ci_low"]), float(row["energy_ci_high"])) == pytest.approx((lo, hi))
-        energy[method] = np.mean(es)
-    for method in KNOWN:
-        row = rows[("walker-walk", method)]
-        assert row["reference"] == "base"
-        assert float(row["energy_change_pct"]) == pytest.approx(100 * (energy[method] - energy["base"]) / energy["base"])
     md = (out / "summary.md").read_text()
-    pe = 100 * (energy["pegrad"] - energy["base"]) / energy["base"]
-    assert f"| walker-walk | PEGrad | 3 |" in md and f"{pe:+.1f} %" in md
+    for task, known in TASKS_KNOWN.items():
+        energy = {}
+        for method, seeds in known.items():
+            rs, es = zip(*(chosen(pts) for pts in seeds.values()))
+            row = rows[(task, method)]
+            assert int(row["n_seeds"]) == len(seeds)
+            assert float(row["return_mean"]) == pytest.approx(np.mean(rs), rel=1e-12)
+            assert float(row["energy_mean"]) == pytest.approx(np.mean(es), rel=1e-12)
+            m, lo, hi = bootstrap_ci(es, n_boot=2000)
+            assert (float(row["energy_ci_low"]), float(row["energy_ci_high"])) == pytest.approx((lo, hi))
+            energy[method] = np.mean(es)
+        for method in known:
+            row = rows[(task, method)]
+            assert row["reference"] == "base"
+            assert float(row["energy_change_pct"]) == pytest.approx(
+                100 * (energy[method] - energy["base"]) / energy["base"])
+        pe = 100 * (energy["pegrad"] - energy["base"]) / energy["base"]
+        assert f"| {task} | PEGrad | {len(known['pegrad'])} |" in md and f"{pe:+.1f} %" in md
     assert md in p.stdout
 
 
@@ -540,7 +550,7 @@ def test_plot_bad_input_is_one_line(tmp_path, plot_sweep):
     p = sh([PY, REPO / "scripts" / "plot.py", tmp_path], check=False)
     assert p.returncode == 1 and p.stderr.strip().count("\n") == 0 and "no TensorBoard event files" in p.stderr
     p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--tasks", "dog-run", "--no-figures"], check=False)
-    assert p.returncode == 1 and "task(s) dog-run not found; found: walker-walk" in p.stderr
+    assert p.returncode == 1 and "task(s) dog-run not found; found: cheetah-run, walker-walk" in p.stderr
 
 
 # ============================================================================ evaluate.py
