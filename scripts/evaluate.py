@@ -16,9 +16,11 @@ paper's energy), ``energy_mech_power_per_step`` (mean Σ|τ·ω|), and their epi
 episode) and ``OUT.json`` (each metric's mean and 95 % bootstrap CI over the episodes, plus
 what was evaluated); the summary is printed. ``OUT`` defaults to ``RUN_DIR/eval/<checkpoint>``.
 
-``--video`` renders with MuJoCo's offscreen renderer: ``MUJOCO_GL`` if set, else EGL, else
-OSMesa, whichever works (a one-line message where none does), and writes the MP4 with the
-ffmpeg of the ``imageio-ffmpeg`` package (or an ``ffmpeg`` on PATH).
+``--video`` renders the first episode(s) through the env's own ``render()`` (MuJoCo's offscreen
+renderer, the env's camera; rendering reads the state and does not change the episodes), with
+``MUJOCO_GL`` if set, else EGL, else OSMesa, whichever works (a one-line message where none
+does), and writes the MP4 with the ffmpeg of the ``imageio-ffmpeg`` package (or an ``ffmpeg``
+on PATH).
 """
 
 from __future__ import annotations
@@ -185,26 +187,27 @@ class VideoWriter:
 
 
 class Recorder:
-    def __init__(self, env, path: Path, width: int, height: int, camera: str | None):
-        import mujoco
+    """Frames of the env's own ``render()`` (built with ``render_mode="rgb_array"``: every PEGrad
+    env renders with MuJoCo's offscreen renderer from its own camera), or, for an env without
+    that option, of a ``mujoco.Renderer`` on the env's model (camera 0, else tracking body 1)."""
 
-        self.model, self.data = mujoco_handles(env)
-        self.renderer = mujoco.Renderer(self.model, height, width)
-        if camera is None:
+    def __init__(self, env, path: Path, width: int, height: int, own_render: bool):
+        self.own = own_render
+        if not own_render:
+            import mujoco
+
+            self.model, self.data = mujoco_handles(env)
+            self.renderer = mujoco.Renderer(self.model, height, width)
             if self.model.ncam > 0:
                 self.camera = 0
-            else:  # no camera in the model: track the first body
+            else:
                 cam = mujoco.MjvCamera()
                 mujoco.mjv_defaultFreeCamera(self.model, cam)
                 cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
                 cam.trackbodyid = 1 if self.model.nbody > 1 else 0
-                cam.distance = max(2.0, 3.0 * float(self.model.stat.extent) / 2)
                 self.camera = cam
-        else:
-            self.camera = int(camera) if camera.lstrip("-").isdigit() else camera
-            if isinstance(self.camera, str) and mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera) < 0:
-                names = [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(self.model.ncam)]
-                raise EvalError(f"no camera {camera!r} in the model; cameras: {', '.join(map(str, names)) or 'none'}")
+        self.env = env
+        self.size = (height, width)
         u = env.unwrapped
         dt = getattr(u, "control_dt", None) or getattr(u, "dt", None)
         fps = (1.0 / float(dt)) if dt else float(getattr(u, "metadata", {}).get("render_fps", 50))
@@ -213,13 +216,22 @@ class Recorder:
         self.fps = fps
 
     def capture(self):
-        self.renderer.update_scene(self.data, camera=self.camera)
-        self.writer.write(self.renderer.render())
+        if self.own:
+            frame = self.env.render()
+        else:
+            self.renderer.update_scene(self.data, camera=self.camera)
+            frame = self.renderer.render()
+        frame = np.asarray(frame)
+        if frame.shape[:2] != self.size:
+            raise EvalError(f"the env rendered {frame.shape[1]}x{frame.shape[0]} frames, not the asked "
+                            f"{self.size[1]}x{self.size[0]}")
+        self.writer.write(frame)
         self.frames += 1
 
     def close(self):
         self.writer.close()
-        self.renderer.close()
+        if not self.own:
+            self.renderer.close()
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -274,7 +286,6 @@ def parse_args(argv=None):
     ap.add_argument("--video", type=Path, default=None, help="write an MP4 of the first episode(s) here")
     ap.add_argument("--video-episodes", type=int, default=1, help="episodes in the video (default 1)")
     ap.add_argument("--video-size", default="480x640", help="HEIGHTxWIDTH of the video (default 480x640)")
-    ap.add_argument("--camera", default=None, help="camera id or name (default: camera 0, else tracking body 1)")
     ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     ap.add_argument("--quiet", action="store_true", help="no per-episode lines")
     args = ap.parse_args(argv)
@@ -303,17 +314,28 @@ def main(argv=None) -> int:
         ckpt = load_checkpoint(path)
         import envs
 
-        try:
-            energy = ckpt["args"].get("energy", "abs_torque")
-            env = envs.make_env(ckpt["env_id"], seed=args.seed, energy=energy, **ckpt["env_options"])
-        except (ValueError, TypeError) as e:
-            raise EvalError(f"cannot build env {ckpt['env_id']!r} of the checkpoint: {e}") from None
+        energy = ckpt["args"].get("energy", "abs_torque")
+        options = dict(ckpt["env_options"])
+        own_render = False
+        env = None
+        if args.video is not None:  # the env's own renderer, at the video's size
+            try:
+                env = envs.make_env(ckpt["env_id"], seed=args.seed, energy=energy, render_mode="rgb_array",
+                                    render_size=args.video_hw, **options)
+                own_render = True
+            except (ValueError, TypeError):
+                env = None
+        if env is None:
+            try:
+                env = envs.make_env(ckpt["env_id"], seed=args.seed, energy=energy, **options)
+            except (ValueError, TypeError) as e:
+                raise EvalError(f"cannot build env {ckpt['env_id']!r} of the checkpoint: {e}") from None
         policy = load_policy(ckpt, args.device)
 
         recorder = None
         if args.video is not None:
             h, w = args.video_hw
-            recorder = Recorder(env, args.video, w, h, args.camera)
+            recorder = Recorder(env, args.video, w, h, own_render)
 
         def progress(row):
             if not args.quiet:

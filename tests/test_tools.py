@@ -652,6 +652,11 @@ def test_evaluate_video(tmp_path):
     frames = [np.frombuffer(f, np.uint8) for f in reader]
     assert meta["size"] == (96, 64) and len(frames) == 21  # the first observation + 20 steps
     assert float(np.std(frames[0])) > 1.0  # a rendered scene, not a blank frame
+    assert float(np.abs(frames[20].astype(int) - frames[0].astype(int)).mean()) > 0.0  # it moves
+    # rendering does not change the episode
+    sh([PY, REPO / "scripts" / "evaluate.py", run, "--episodes", "1", "--max-steps", "20", "--out", tmp_path / "novid",
+        "--quiet"], env=env)
+    assert (tmp_path / "res.csv").read_text() == (tmp_path / "novid.csv").read_text()
     # a backend that does not exist: one clear line
     p = sh([PY, REPO / "scripts" / "evaluate.py", run, "--video", tmp_path / "w.mp4"],
            env=dict(env, MUJOCO_GL="no-such-gl"), check=False)
