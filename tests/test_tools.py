@@ -177,6 +177,36 @@ def test_sweep_bad_input_is_one_clear_line(tmp_path, args, msg):
     assert p.stderr.count("\n") == 1 and msg in p.stderr, p.stderr
 
 
+def test_sweep_slurm_job_script(tmp_path):
+    """--no-submit: the job script an array submission would use (no Slurm needed)."""
+    root = tmp_path / "sw"
+    (root / "dog-run" / "pegrad" / "seed1").mkdir(parents=True)
+    (root / "dog-run" / "pegrad" / "seed1" / "DONE").write_text("")
+    p = sh(["bash", SWEEP_SLURM, "--no-submit", "--tasks", "dog-run", "--methods", "pegrad,pcgrad", "--seeds", "1,2",
+            "--root", root, "--python", PY, "--partition", "gpu", "--time", "2-00:00:00", "--gres", "gpu:1",
+            "--cpus-per-task", "4", "--mem", "16G", "--max-parallel", "2", "--sbatch-arg", "--qos=low"])
+    assert f"# skip (DONE): {root}/dog-run/pegrad/seed1" in p.stdout
+    jobdir = Path(p.stdout.split(" -> ")[1].split("/job.sbatch")[0])
+    runs = [ln.split("\t") for ln in (jobdir / "runs.tsv").read_text().splitlines()]
+    assert [r[0] for r in runs] == [f"{root}/dog-run/pegrad/seed2", f"{root}/dog-run/pcgrad/seed1",
+                                    f"{root}/dog-run/pcgrad/seed2"]
+    assert shlex.split(runs[1][1]) == [PY, f"{REPO}/sac_pcgrad.py", "--env", "dog-run", "--seed", "1",
+                                       "--exp-name", "pcgrad"]
+    job = (jobdir / "job.sbatch").read_text()
+    directives = [ln[len("#SBATCH "):] for ln in job.splitlines() if ln.startswith("#SBATCH ")]
+    for d in ("--array=0-2%2", "--requeue", "--open-mode=append", f"--output={jobdir}/%A_%a.out", "--partition=gpu",
+              "--time=2-00:00:00", "--signal=B:USR1@120", "--gres=gpu:1", "--cpus-per-task=4", "--mem=16G",
+              "--qos=low", f"--chdir={REPO}"):
+        assert d in directives, (d, directives)
+    assert f"--exec-list {jobdir}/runs.tsv --index \"$SLURM_ARRAY_TASK_ID\"" in job
+    assert sh(["bash", "-n", jobdir / "job.sbatch"]).returncode == 0
+    # without --time there is no time-limit signal
+    p = sh(["bash", SWEEP_SLURM, "--no-submit", "--tasks", "dog-run", "--methods", "pcgrad", "--seeds", "1",
+            "--root", tmp_path / "sw2", "--python", PY])
+    job = next((tmp_path / "sw2" / "slurm").glob("*/job.sbatch")).read_text()
+    assert "--signal" not in job and "#SBATCH --array=0-0\n" in job
+
+
 # A training script that follows the run-dir contract (DONE, checkpoints/last.pt, --run-dir /
 # --resume) and records what it was asked to do; it trains nothing. It lets the sweep
 # machinery (pool, skip, resume, Slurm requeue) be tested exactly and fast.
