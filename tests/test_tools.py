@@ -31,6 +31,13 @@ PY = sys.executable
 ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
 HAVE_SAC = (REPO / "sac_pegrad.py").is_file()
 needs_sac = pytest.mark.skipif(not HAVE_SAC, reason="sac_pegrad.py is not in the tree yet (lead's issue-7 part)")
+HAVE_PPO = (REPO / "ppo_pegrad_go2.py").is_file()
+needs_ppo = pytest.mark.skipif(not HAVE_PPO, reason="ppo_pegrad_go2.py is not in the tree yet (issue 6)")
+# the smallest ppo_pegrad_go2.py run: 2 PPO iterations of 4 envs x 16 steps
+TINY_PPO = ["--num-envs", "4", "--num-steps", "16", "--num-minibatches", "2", "--update-epochs", "2",
+            "--actor-hidden", "32", "32", "--critic-hidden", "32", "--disc-hidden", "32", "16",
+            "--disc-batch-size", "32", "--no-cuda", "--env-threads", "1", "--num-threads", "1",
+            "--total-timesteps", "128", "--eval-every", "0", "--checkpoint-every", "64"]
 # the smallest sac_pegrad.py run that reaches gradient steps and writes its checkpoints
 TINY_SAC = ["--arch", "mlp", "--hidden-dim", "32", "--batch-size", "32", "--buffer-size", "1000",
             "--total-timesteps", "300", "--learning-starts", "100", "--eval-every", "0", "--eval-episodes", "1",
@@ -709,3 +716,23 @@ def test_evaluate_tiny_sac_checkpoint(tiny_sac_sweep, tmp_path):
     res = json.loads((tmp_path / "res.json").read_text())
     assert res["script"] == "sac_pegrad" and res["env_id"] == "cartpole-balance" and res["global_step"] > 0
     assert "sac_pegrad on cartpole-balance" in p.stdout
+
+
+@needs_ppo
+def test_tiny_real_ppo_sweep_and_evaluate(tmp_path):
+    root = tmp_path / "sw"
+    cmd = ["bash", SWEEP, "--tasks", "go2", "--methods", "ppo-pegrad", "--seeds", "1", "--root", root,
+           "--python", PY, "--", *TINY_PPO]
+    p = sh(cmd, timeout=600, check=False)
+    d = root / "go2-saw" / "ppo-pegrad" / "seed1"
+    assert p.returncode == 0, p.stdout + p.stderr + (Path(f"{d}.log").read_text() if Path(f"{d}.log").exists() else "")
+    assert (d / "DONE").exists() and (d / "checkpoints" / "last.pt").exists()
+    assert "0 run(s) executed, 1 skipped (DONE)" in sh(cmd).stdout
+    sh([PY, REPO / "scripts" / "evaluate.py", d, "--which", "last", "--episodes", "1", "--max-steps", "20",
+        "--out", tmp_path / "res", "--quiet"])
+    with open(tmp_path / "res.csv") as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames == EVAL_COLUMNS
+        rows = list(reader)
+    assert len(rows) == 1 and 1 <= int(rows[0]["length"]) <= 20 and float(rows[0]["energy_abs_torque_per_step"]) > 0
+    assert json.loads((tmp_path / "res.json").read_text())["env_id"] == "go2-saw"
