@@ -446,10 +446,12 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha: float
     One sampled action ``a`` and one ``log pi``. The critics see two detached copies
     of ``a`` (task members get ``a_r``, energy members ``a_e``), so ONE backward
     through the critic ensemble yields ``dQ_r/da`` and ``dQ_e/da`` separately; the
-    chain rule then needs only two cheap vector-Jacobian products through the actor:
-    ``g_R = J^T [-dQ_r/da, alpha] / B`` and ``g_E = J^T [s dQ_e/da, alpha] / B``.
-    (scripts/bench_update.py measures this against two full backward passes and
-    batched gradients; tests check it equals autograd on L_R and L_E directly.)
+    chain rule then needs only two vector-Jacobian products through the (small)
+    actor, ``g_R = J^T [-dQ_r/da, alpha] / B`` and ``g_E = J^T [s dQ_e/da, alpha] / B``,
+    taken together as one batched backward (``is_grads_batched``).
+    scripts/bench_update.py measures this against two full backward passes and
+    batched gradients of the two losses (all exact; this one is the fastest);
+    tests check it equals autograd on L_R and L_E directly.
     """
     a, logp = actor.sample(n_obs)
     a_r = a.detach().requires_grad_(True)
@@ -458,14 +460,14 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha: float
     q_r, q_e = torch.min(q[0], q[1]), torch.max(q[2], q[3])
     dq_r, dq_e = torch.autograd.grad(q_r.sum() + q_e.sum(), [a_r, a_e])
     b = n_obs.shape[0]
-    d_logp = torch.full_like(logp, alpha / b)
-    g_r = torch.autograd.grad([a, logp], params, grad_outputs=[-dq_r / b, d_logp], retain_graph=True)
-    g_e = torch.autograd.grad([a, logp], params, grad_outputs=[energy_scale * dq_e / b, d_logp])
+    d_a = torch.stack([-dq_r / b, energy_scale * dq_e / b])
+    d_logp = torch.full((2, b), alpha / b, dtype=logp.dtype, device=logp.device)
+    grads = torch.autograd.grad([a, logp], params, grad_outputs=[d_a, d_logp], is_grads_batched=True)
+    flat = torch.cat([g.reshape(2, -1) for g in grads], 1)
     with torch.no_grad():
         loss_r = (alpha * logp - q_r).mean()
         loss_e = (alpha * logp + energy_scale * q_e).mean()
-    return (torch.cat([g.reshape(-1) for g in g_r]), torch.cat([g.reshape(-1) for g in g_e]),
-            loss_r, loss_e, logp.detach())
+    return flat[0], flat[1], loss_r, loss_e, logp.detach()
 
 
 def assign_flat_grad(params, flat: torch.Tensor) -> None:

@@ -13,8 +13,8 @@ methods interleaved so machine noise hits all alike), observation 223 / action
   ``two-backward`` (two ``autograd.grad`` through actor and critics,
   ``retain_graph``), ``batched`` (one ``autograd.grad`` of the stacked losses
   with ``is_grads_batched``), ``split`` (one critic backward on two detached
-  action copies + two actor VJPs; what the scripts use), ``split+batched-vjp``
-  (the same, the two actor VJPs as one batched backward).
+  action copies + two sequential actor VJPs), ``split+batched-vjp`` (the same,
+  the two actor VJPs as one batched backward; what the scripts use).
 
 Part 2 (``--sps``): full training-loop steps/s of the three scripts side by
 side on one env (TensorBoard ``charts/SPS`` at the end of each run; the
@@ -109,21 +109,20 @@ def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden:
         flat = torch.cat([g.reshape(2, -1) for g in gs], 1)
         return flat[0], flat[1]
 
-    def split():
+    def split_batched():
         return sac_pegrad.actor_gradients(actor, qf, obs, alpha, scale, params)[:2]
 
-    def split_batched():
-        """split, but the two actor VJPs as one batched backward (is_grads_batched)."""
+    def split():
+        """split_batched, but the two actor VJPs as two sequential backward passes."""
         a, logp = actor.sample(obs)
         a_r, a_e = a.detach().requires_grad_(True), a.detach().requires_grad_(True)
         q = qf(obs, torch.stack([a_r, a_r, a_e, a_e]))
         dq_r, dq_e = torch.autograd.grad(torch.min(q[0], q[1]).sum() + torch.max(q[2], q[3]).sum(), [a_r, a_e])
         b = obs.shape[0]
-        d_logp = torch.full((2, b), alpha / b)
-        gs = torch.autograd.grad([a, logp], params, grad_outputs=[torch.stack([-dq_r / b, scale * dq_e / b]), d_logp],
-                                 is_grads_batched=True)
-        flat = torch.cat([g.reshape(2, -1) for g in gs], 1)
-        return flat[0], flat[1]
+        d_logp = torch.full_like(logp, alpha / b)
+        g_r = torch.autograd.grad([a, logp], params, grad_outputs=[-dq_r / b, d_logp], retain_graph=True)
+        g_e = torch.autograd.grad([a, logp], params, grad_outputs=[scale * dq_e / b, d_logp])
+        return torch.cat([g.reshape(-1) for g in g_r]), torch.cat([g.reshape(-1) for g in g_e])
 
     # exactness of the alternatives (same sampled action)
     ref = None
