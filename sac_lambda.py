@@ -497,6 +497,9 @@ def main(args: Args) -> None:
         env = envs.restore_env(env, c["env_state"])
         obs, energy_scale, best_eval = c["obs"], c["energy_scale"], c["best_eval"]
         start_step = c["global_step"]
+        done_file = os.path.join(run_dir, "DONE")
+        if start_step < args.total_timesteps and os.path.exists(done_file):
+            os.remove(done_file)  # the run is being extended: not done until it reaches the new budget
         print(f"resumed {run_dir} at step {start_step}")
 
     writer = SummaryWriter(run_dir, purge_step=start_step if resume_ckpt is not None else None)

@@ -185,6 +185,7 @@ def test_resume_continues_exactly(tmp_path):
     sac_pegrad.main(sac_pegrad.Args(**{**cfg, "total_timesteps": 1100}, run_dir=str(part)))
     assert (part / "DONE").exists()
     sac_pegrad.main(sac_pegrad.Args(resume=str(part), total_timesteps=1300))
+    assert (part / "DONE").read_text().strip() == "1300"
     a, b = scalars(full), scalars(part)
     for tag in ("losses/qf1_loss", "losses/qfe1_loss", "losses/actor_loss", "pegrad/cos_gr_ge"):
         after_a = [(st, v) for st, v in a[tag] if st > 1100]
