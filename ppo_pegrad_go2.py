@@ -32,6 +32,8 @@ penalty 5 on demonstration samples) from IsaacGymEnvs' AMP (NVIDIA, BSD-3). Code
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import math
 import os
@@ -72,13 +74,15 @@ class Args:
     checkpoint_every: int = 5_000_000
     """write checkpoints/last.pt every this many env steps (and always at the end)"""
     eval_every: int = 20_000_000
-    """run the standing/walking evaluation protocols every this many env steps (0: only at the end)"""
+    """run the evaluation protocols (standing, walking, return) every this many env steps and at the end (0: never)"""
     eval_episodes: int = 8
     """robots evaluated in parallel in each protocol (and episodes of the return evaluation)"""
     export: bool = False
     """at the end, export the policy (TorchScript, ONNX if available, JSON of the deployment constants) to {run_dir}/export"""
     num_threads: int = 0
     """torch CPU threads (0: leave torch's default)"""
+    env_threads: Optional[int] = None
+    """simulator threads (mujoco.rollout; default min(cpu count, num_envs))"""
     # ---- environment ------------------------------------------------------------------------
     energy: str = "abs_torque"
     """energy objective: abs_torque (sum |tau|, the paper's) or mech_power (sum |tau * qd|)"""
@@ -95,7 +99,7 @@ class Args:
     """lambda method only: weight of the energy advantage, A = A_r - lam * A_e (energy in its own units, like a penalty weight)"""
     torque_penalty: float = PAPER_TORQUE_WEIGHT
     """penalty method only: weight w of the reward term -w * ||tau||^2 (paper 0.0002; 0 gives the lambda=0 baseline)"""
-    energy_scale: float = 0.02
+    energy_scale: float = 1e-3
     """energy is multiplied by this before it reaches the energy critic (keeps value targets O(1); advantages are normalised anyway)"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
     total_timesteps: int = 10_000 * 4096 * 24
@@ -194,6 +198,16 @@ def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: 
         last = delta + gamma * lam * (1.0 - done[t]) * last
         adv[t] = last
     return adv, adv + values
+
+
+def bootstrap_values(values, final_values, last_values, dones):
+    """next_values for :func:`gae`: next_values[t] = final_values[t] (the critic on
+    ``info["final_obs"]``) where the episode ended at step t, else values[t + 1]; for the last
+    step values[T] = last_values (the critic on the observation after the rollout).
+    values, final_values: (T, N[, K]); last_values: (N[, K]); dones: (T, N) bool."""
+    nxt = torch.cat([values[1:], last_values.unsqueeze(0)], 0)
+    d = dones if values.dim() == 2 else dones.unsqueeze(-1)
+    return torch.where(d, final_values, nxt)
 
 
 def style_reward(logits: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
@@ -458,9 +472,28 @@ def parse_args(argv=None) -> Args:
         names = {f.name for f in fields(Args)}
         stored = {k: (tuple(v) if isinstance(v, list) else v) for k, v in stored.items() if k in names}
         default = Args(**{**asdict(default), **stored, "resume": known.resume})
-    args = tyro.cli(Args, args=argv, default=default)
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(buf):
+            args = tyro.cli(Args, args=argv, default=default)
+    except SystemExit as e:
+        text = buf.getvalue()
+        if not e.code:  # --help: show tyro's text as is
+            sys.stdout.write(text)
+            raise
+        raise SystemExit(f"error: {_one_line(text)}") from None
+    sys.stdout.write(buf.getvalue())
     validate(args)
     return args
+
+
+def _one_line(text: str) -> str:
+    """tyro's boxed parse error -> its first informative line (one-line CLI errors)."""
+    lines = [ln.strip(" │╭╮╰╯─\t") for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln and not ln.startswith(("For full helptext", "Argument helptext"))]
+    head = [ln for ln in lines if not set(ln) <= set("─-")]
+    msg = head[1] if len(head) > 1 and head[0].endswith(("error", "options", "arguments")) else (head[0] if head else "bad arguments")
+    return f"{msg} (run with --help for the options)"
 
 
 # ============================================================================================
@@ -580,11 +613,22 @@ def _eval_env(args: Args, n: int, seed: int, command):
                      domain_randomization=False, obs_noise=False)
 
 
+def _restart_episode_clock(venv) -> None:
+    """Restart the env's episode clock (time-limit truncation only) so that a measurement
+    window after a burn-in fits inside one episode. Go2VecEnv has no public hook for this;
+    its per-env step counter is ``_task.episode_step`` (with a fixed command and no domain
+    randomisation it governs nothing but the 20 s truncation)."""
+    task = getattr(venv, "_task", None)
+    if task is not None and hasattr(task, "episode_step"):
+        task.episode_step[:] = 0
+
+
 def evaluate(policy, args: Args, seed: int) -> dict:
     """Standing, walking and return protocols with the deterministic policy; returns flat metrics.
 
     * standing: zero command; ``stand_burnin_s`` unmeasured, then ``stand_seconds`` measured:
-      mean sum|tau| per step, mean mechanical power, success = no fall in the whole run;
+      mean sum|tau| per step, mean mechanical power, success = no fall and the whole window
+      measured (the env's episode clock is restarted after the burn-in, so 20 s fit);
     * walking: command (walk_speed, 0, 0); ``walk_startup_s`` unmeasured, then measured until
       the base covered ``walk_distance`` in x from where the measurement began (time limit
       2 x distance / speed), then ``walk_slowdown_s`` at zero command, unmeasured. Success =
@@ -593,67 +637,69 @@ def evaluate(policy, args: Args, seed: int) -> dict:
     * return: one full episode per robot with the env's own SaW command sampling.
     A robot that falls (episode ends) is marked failed and no longer measured.
     """
-    n, dt = args.eval_episodes, None
+    n = args.eval_episodes
     out = {}
     # ---- standing ----
     venv = _eval_env(args, n, seed, (0.0, 0.0, 0.0))
     dt = float(venv.dt)
     obs = venv.reset()
-    alive = np.ones(n, bool)
-    tau = np.zeros(n)
-    powr = np.zeros(n)
-    cnt = np.zeros(n)
+    fell = np.zeros(n, bool)        # terminated (fall / base contact) at any time: failure
+    measuring = np.ones(n, bool)    # still inside its own episode (a reset ends the measurement)
+    tau, powr, cnt = np.zeros(n), np.zeros(n), np.zeros(n)
     burn, meas = int(round(args.stand_burnin_s / dt)), int(round(args.stand_seconds / dt))
     for t in range(burn + meas):
+        if t == burn:
+            _restart_episode_clock(venv)
         obs, _, term, trunc, info = venv.step(policy(obs))
-        ended = term | trunc
+        fell |= term & measuring
         if t >= burn:
-            m = alive & ~ended
+            m = measuring & ~term
             tau += np.where(m, info["energy_abs_torque"], 0.0)
             powr += np.where(m, info["energy_mech_power"], 0.0)
             cnt += m
-        alive &= ~term
-        if t < burn + meas - 1:
-            alive &= ~trunc
+        measuring &= ~(term | trunc)
     c = np.maximum(cnt, 1)
     out.update({"stand/torque": float(np.mean(tau / c)), "stand/power": float(np.mean(powr / c)),
-                "stand/success": float(alive.mean())})
+                "stand/success": float(np.mean(~fell & (cnt >= meas)))})
     # ---- walking ----
     venv = _eval_env(args, n, seed + 1, (args.walk_speed, 0.0, 0.0))
     obs = venv.reset()
-    alive = np.ones(n, bool)
+    fell = np.zeros(n, bool)
+    measuring = np.ones(n, bool)
     startup = int(round(args.walk_startup_s / dt))
     limit = int(math.ceil(2 * args.walk_distance / args.walk_speed / dt))
     tau, powr, cnt = np.zeros(n), np.zeros(n), np.zeros(n)
     x0 = np.zeros(n)
-    done_walk = np.zeros(n, bool)
+    dist = np.zeros(n)
+    reached = np.zeros(n, bool)
     for t in range(startup + limit):
         if t == startup:
             x0 = venv.base_pos()[:, 0].copy()
         obs, _, term, trunc, info = venv.step(policy(obs))
+        fell |= term & measuring
         ended = term | trunc
-        alive &= ~ended
         if t >= startup:
-            m = alive & ~done_walk
+            m = measuring & ~ended & ~reached
             tau += np.where(m, info["energy_abs_torque"], 0.0)
             powr += np.where(m, info["energy_mech_power"], 0.0)
             cnt += m
-            dist = venv.base_pos()[:, 0] - x0
-            done_walk |= alive & (dist >= args.walk_distance)
-        if (done_walk | ~alive).all():
+            dist = np.where(m, venv.base_pos()[:, 0] - x0, dist)
+            reached |= m & (dist >= args.walk_distance)
+        measuring &= ~ended
+        if not (measuring & ~reached).any():
             break
-    dist = np.where(done_walk, args.walk_distance, venv.base_pos()[:, 0] - x0)
     speed = dist / np.maximum(cnt, 1) / dt
     venv.set_command(np.zeros(3))
     for _ in range(int(round(args.walk_slowdown_s / dt))):  # slow-down: unmeasured, a fall still fails
         obs, _, term, trunc, info = venv.step(policy(obs))
-        alive &= ~term
+        fell |= term & measuring
+        measuring &= ~(term | trunc)
     speed_err = np.abs(speed - args.walk_speed)
-    success = alive & done_walk & (speed_err <= 0.2 * args.walk_speed)
+    success = ~fell & reached & (speed_err <= 0.2 * args.walk_speed)
     c = np.maximum(cnt, 1)
     out.update({"walk/torque": float(np.mean(tau / c)), "walk/power": float(np.mean(powr / c)),
-                "walk/success": float(success.mean()), "walk/no_fall": float(alive.mean()),
-                "walk/distance": float(np.mean(np.minimum(dist, args.walk_distance))),
+                "walk/success": float(success.mean()), "walk/no_fall": float(np.mean(~fell)),
+                "walk/distance": float(np.mean(np.clip(dist, 0.0, args.walk_distance))),
                 "walk/speed_error": float(np.mean(speed_err))})
     # ---- return: one full episode per robot, the env's own commands ----
     from envs.go2 import Go2VecEnv
@@ -689,24 +735,55 @@ def format_eval(m: dict, step: int) -> str:
 # Training
 # ============================================================================================
 
-def env_state(venv):
-    """Full simulator state for an exact resume (get_state() if the env has it, else a pickle)."""
-    return venv.get_state() if hasattr(venv, "get_state") else pickle.dumps(venv)
+_TASK_ARRAYS = ("commands", "last_actions", "air_time", "last_contact", "episode_step", "ep_return", "ep_energy")
 
 
-def restore_env(venv, state):
-    if hasattr(venv, "set_state") and not isinstance(state, (bytes, bytearray)):
-        venv.set_state(state)
-        return venv
-    return pickle.loads(state)
+def env_state(venv) -> dict:
+    """Full simulator state for an exact resume.
+
+    Uses ``venv.get_state()`` when the env provides one; otherwise it reads the state of
+    ``envs.go2.Go2VecEnv`` (physics state vectors, the task's per-env arrays, the per-env random
+    streams, the randomised model parameters). Nothing else in the env changes between steps.
+    """
+    if hasattr(venv, "get_state"):
+        return {"native": venv.get_state()}
+    t = venv._task
+    st = {"sim_state": t.sim.state.copy(), "rngs": [r.bit_generator.state for r in t.rngs],
+          "fixed_command": None if t.fixed_command is None else np.array(t.fixed_command)}
+    st.update({k: np.array(getattr(t, k)) for k in _TASK_ARRAYS})
+    if t.sim._per_env_models:
+        st["models"] = [(m.geom_friction.copy(), m.body_mass.copy(), m.body_inertia.copy()) for m in t.sim.models]
+    return st
+
+
+def restore_env(venv, st: dict) -> None:
+    """Inverse of :func:`env_state` on a freshly built env of the same size and options."""
+    if "native" in st:
+        venv.set_state(st["native"])
+        return
+    t = venv._task
+    if st["sim_state"].shape != t.sim.state.shape:
+        raise SystemExit(f"error: checkpoint holds {st['sim_state'].shape[0]} envs, this run has {t.sim.state.shape[0]}")
+    for k in _TASK_ARRAYS:
+        getattr(t, k)[...] = st[k]
+    t.fixed_command = st["fixed_command"]
+    for r, s_ in zip(t.rngs, st["rngs"]):
+        r.bit_generator.state = s_
+    if "models" in st:
+        for i, (fr, ms, inn) in enumerate(st["models"]):
+            m = t.sim.models[i]
+            m.geom_friction[:], m.body_mass[:], m.body_inertia[:] = fr, ms, inn
+            t.sim.set_const(i)
+    for i in range(t.n):
+        t.sim.set_state(i, st["sim_state"][i, t.sim._qpos_sl], st["sim_state"][i, t.sim._qvel_sl])
+    t.sim.state[:] = st["sim_state"]
 
 
 def torque_term(info, venv) -> np.ndarray:
-    """-||tau||^2 at weight 1 (the env reports it at its own weight in reward_terms['torque'])."""
-    w = float(getattr(venv, "reward_weights", {}).get("torque", -PAPER_TORQUE_WEIGHT)) if \
-        isinstance(getattr(venv, "reward_weights", None), dict) else -PAPER_TORQUE_WEIGHT
-    return np.asarray(info["reward_terms"]["torque"], dtype=np.float64) / abs(w) * -np.sign(w) * -1.0 \
-        if w != 0 else np.zeros(venv.num_envs)
+    """-||tau||^2 (times the env's dt reward scaling) at weight 1: the env reports the torque
+    term at its own weight (``reward_weights["torque"]``, the paper's -0.0002)."""
+    w = abs(float(venv.reward_weights["torque"]))
+    return np.asarray(info["reward_terms"]["torque"], dtype=np.float64) / w
 
 
 def main(args: Args) -> str:
@@ -732,7 +809,10 @@ def main(args: Args) -> str:
 
     # ---- env, demonstrations, networks ----
     venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, fixed_command=None,
-                     domain_randomization=args.domain_randomization, obs_noise=args.obs_noise)
+                     domain_randomization=args.domain_randomization, obs_noise=args.obs_noise,
+                     num_threads=args.env_threads)
+    # the style reward is scaled like every env reward term (the env multiplies them by dt)
+    reward_dt = float(getattr(venv, "reward_dt_scale", 1.0))
     demos = load_demos(args.demo_path)
     demo_rng = np.random.default_rng(args.seed + 12345)
     shuffle_rng = np.random.default_rng(args.seed + 54321)
@@ -770,7 +850,7 @@ def main(args: Args) -> str:
         disc_opt.load_state_dict(c["disc_opt"])
         lr = c["lr"]
         global_step, iteration, last_eval_step, best_return = c["global_step"], c["iteration"], c["last_eval_step"], c["best_return"]
-        venv = restore_env(venv, c["env_state"])
+        restore_env(venv, c["env_state"])
         next_obs, amp_prev = c["next_obs"], c["amp_prev"]
         demo_rng.bit_generator.state = c["demo_rng"]
         shuffle_rng.bit_generator.state = c["shuffle_rng"]
@@ -796,8 +876,11 @@ def main(args: Args) -> str:
         save_atomic(ck, path)
         return ck
 
+    eval_time = 0.0
+
     def run_eval(step: int) -> None:
-        nonlocal best_return
+        nonlocal best_return, eval_time
+        t0 = time.time()
         pol = load_policy({"args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim,
                            "actor": actor.state_dict(), "obs_rms": obs_rms.state_dict()}, device)
         m = evaluate(pol, args, seed=args.seed + 1000)
@@ -810,13 +893,14 @@ def main(args: Args) -> str:
         if m["return"] > best_return:
             best_return = m["return"]
             checkpoint(os.path.join(run_dir, "checkpoints", "best.pt"))
+        eval_time += time.time() - t0
 
     # rollout storage
     obs_buf = torch.zeros(T, N, obs_dim, device=device)
     act_buf = torch.zeros(T, N, act_dim, device=device)
     logp_buf = torch.zeros(T, N, device=device)
     val_buf = torch.zeros(T, N, K, device=device)
-    nextval_buf = torch.zeros(T, N, K, device=device)
+    finalval_buf = torch.zeros(T, N, K, device=device)
     term_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
     trunc_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
     task_buf = torch.zeros(T, N, device=device)
@@ -861,13 +945,10 @@ def main(args: Args) -> str:
             trunc_t = torch.as_tensor(trunc, device=device)
             term_buf[step], trunc_buf[step] = term_t, trunc_t
             done = np.asarray(term) | np.asarray(trunc)
-            if step > 0:
-                nextval_buf[step - 1] = torch.where(prev_done.unsqueeze(-1), nextval_buf[step - 1], val_buf[step])
-            if done.any():
+            if done.any():  # truncation bootstraps from the old episode's last observation
                 fo = torch.as_tensor(info["final_obs"][done], dtype=torch.float32, device=device)
                 with torch.no_grad():
-                    nextval_buf[step, torch.as_tensor(done, device=device)] = critics(obs_rms(fo) if args.norm_obs else fo)
-            prev_done = torch.as_tensor(done, device=device)
+                    finalval_buf[step, torch.as_tensor(done, device=device)] = critics(obs_rms(fo) if args.norm_obs else fo)
             if "_episode" in info and np.any(info["_episode"]):
                 msk = np.asarray(info["_episode"])
                 ep_r += list(np.asarray(info["episode"]["r"])[msk]); ep_l += list(np.asarray(info["episode"]["l"])[msk])
@@ -875,12 +956,12 @@ def main(args: Args) -> str:
         with torch.no_grad():
             raw = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
             last_v = critics(obs_rms(raw) if args.norm_obs else raw)
-        nextval_buf[T - 1] = torch.where(prev_done.unsqueeze(-1), nextval_buf[T - 1], last_v)
+        nextval_buf = bootstrap_values(val_buf, finalval_buf, last_v, term_buf | trunc_buf)
 
         # ---------------- style reward, objectives, GAE ----------------
         with torch.no_grad():
             logits = disc(amp_s_buf.reshape(-1, amp_dim), amp_s2_buf.reshape(-1, amp_dim)).reshape(T, N)
-            style_buf = args.style_coef * style_reward(logits, args.style_eps)
+            style_buf = args.style_coef * reward_dt * style_reward(logits, args.style_eps)
         rewards = objective_rewards(args.method, task_buf, style_buf, energy_buf, torque_buf, args)
         adv, ret = gae(rewards, val_buf, nextval_buf, term_buf, trunc_buf, args.gamma, args.gae_lambda)
 
@@ -1004,8 +1085,8 @@ def main(args: Args) -> str:
         for k, v in means.items():
             if k.startswith("pegrad/"):
                 writer.add_scalar(k, v, global_step)
-            elif k.startswith("disc_"):
-                writer.add_scalar(f"losses/{k}" if k in ("disc_bce", "disc_grad_penalty") else f"disc/{k[5:]}", v, global_step)
+            elif k.startswith("disc_acc"):
+                writer.add_scalar(f"disc/{k[5:]}", v, global_step)
             else:
                 writer.add_scalar(f"losses/{k}", v, global_step)
         writer.add_scalar("disc/accuracy", 0.5 * (means["disc_acc_demo"] + means["disc_acc_policy"]), global_step)
@@ -1019,7 +1100,7 @@ def main(args: Args) -> str:
             writer.add_scalar("charts/episodic_length", float(np.mean(ep_l)), global_step)
             writer.add_scalar("charts/episodic_energy", float(np.mean(ep_e)), global_step)
             writer.add_scalar("charts/episodic_energy_per_step", float(np.mean(np.asarray(ep_e) / np.maximum(ep_l, 1))), global_step)
-        sps = int((global_step - start_step) / max(time.time() - start_time, 1e-9))
+        sps = int((global_step - start_step) / max(time.time() - start_time - eval_time, 1e-9))  # training only
         writer.add_scalar("charts/SPS", sps, global_step)
         print(f"iter {iteration}/{num_iterations} step {global_step} SPS {sps} "
               f"task_r/step {task_buf.mean().item():.4f} style/step {style_buf.mean().item():.4f} "

@@ -1,0 +1,339 @@
+"""Tests of ppo_pegrad_go2.py: GAE, style reward, discriminator, projections, end-to-end runs,
+export, CLI errors and exact resume. Tiny settings everywhere (2 shared CPU cores)."""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import ppo_pegrad_go2 as P  # noqa: E402  (importing must not train)
+
+torch.set_num_threads(1)
+
+TINY = ["--num-envs", "4", "--num-steps", "16", "--num-minibatches", "2", "--update-epochs", "2",
+        "--actor-hidden", "32", "32", "--critic-hidden", "32", "--disc-hidden", "32", "16",
+        "--disc-batch-size", "32", "--no-cuda", "--env-threads", "1", "--num-threads", "1"]
+
+
+def scalars(run_dir: str) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    out = {}
+    for f in sorted(glob.glob(os.path.join(run_dir, "events.*"))):
+        ea = EventAccumulator(f, size_guidance={"scalars": 0})
+        ea.Reload()
+        for tag in ea.Tags()["scalars"]:
+            for e in ea.Scalars(tag):
+                out[(tag, e.step)] = e.value
+    return out
+
+
+def run(argv):
+    return P.main(P.parse_args(argv))
+
+
+# ------------------------------------------------------------------------------ GAE
+def test_gae_truncation_and_termination_hand_computed():
+    g, lam = 0.9, 0.8
+    # env 0: truncated at t=1 (bootstrap from V(final_obs) = 5.0); env 1: terminated at t=0
+    r = torch.tensor([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])
+    v = torch.tensor([[0.5, 1.0], [0.6, 2.0], [0.7, 3.0]])
+    final_v = torch.tensor([[0.0, 9.0], [5.0, 0.0], [0.0, 0.0]])  # critic on final_obs where done
+    last_v = torch.tensor([0.8, 4.0])
+    term = torch.tensor([[False, True], [False, False], [False, False]])
+    trunc = torch.tensor([[False, False], [True, False], [False, False]])
+    nv = P.bootstrap_values(v, final_v, last_v, term | trunc)
+    assert torch.equal(nv, torch.tensor([[0.6, 9.0], [5.0, 3.0], [0.8, 4.0]]))
+    adv, ret = P.gae(r, v, nv, term, trunc, g, lam)
+    # env 0 by hand: d2 = 3 + .9*.8 - .7; d1 = 2 + .9*5 - .6 (truncation: bootstrapped, recursion cut);
+    # d0 = 1 + .9*.6 - .5, A0 = d0 + .9*.8*A1
+    a2, a1 = 3 + 0.9 * 0.8 - 0.7, 2 + 0.9 * 5.0 - 0.6
+    a0 = 1 + 0.9 * 0.6 - 0.5 + 0.72 * a1
+    # env 1: termination at t=0 drops V(s1) (=9 would be wrong): A0 = 1 - 1 = 0
+    b2 = 1 + 0.9 * 4.0 - 3.0
+    b1 = 1 + 0.9 * 3.0 - 2.0 + 0.72 * b2
+    b0 = 1 - 1.0
+    expect = torch.tensor([[a0, b0], [a1, b1], [a2, b2]])
+    assert torch.allclose(adv, expect, atol=1e-6)
+    assert torch.allclose(ret, expect + v, atol=1e-6)
+    # both objectives at once (K = 2): energy objective with its own numbers (2x reward, 3x values)
+    r2 = torch.stack([r, 2 * r], -1)
+    v2 = torch.stack([v, 3 * v], -1)
+    nv2 = P.bootstrap_values(v2, torch.stack([final_v, 3 * final_v], -1), torch.stack([last_v, 3 * last_v], -1),
+                             term | trunc)
+    adv2, _ = P.gae(r2, v2, nv2, term, trunc, g, lam)
+    assert torch.allclose(adv2[..., 0], expect, atol=1e-6)
+    e_env0_a1 = 4 + 0.9 * 15.0 - 1.8
+    e_env0_a0 = 2 + 0.9 * 1.8 - 1.5 + 0.72 * e_env0_a1
+    assert math.isclose(adv2[1, 0, 1].item(), e_env0_a1, rel_tol=1e-6)
+    assert math.isclose(adv2[0, 0, 1].item(), e_env0_a0, rel_tol=1e-6)
+    assert math.isclose(adv2[0, 1, 1].item(), 2 - 3.0, abs_tol=1e-6)
+
+
+# ------------------------------------------------------------------------------ AMP
+def test_style_reward_formula():
+    logits = torch.tensor([-30.0, -3.0, -0.5, 0.0, 0.7, 4.0, 12.0, 80.0], dtype=torch.float64)
+    for eps in (1e-4, 1e-2):
+        expect = -torch.log(torch.clamp(1 - torch.sigmoid(logits), min=eps))
+        got = P.style_reward(logits, eps)
+        assert torch.allclose(got, expect, rtol=1e-6, atol=1e-9), (eps, got, expect)
+        assert got.max().item() == pytest.approx(-math.log(eps))  # capped by eps
+    assert P.style_reward(torch.tensor([0.0])).item() == pytest.approx(math.log(2.0))
+
+
+def test_discriminator_gradient_penalty_on_demo_data():
+    from envs.go2 import load_demos
+    torch.manual_seed(0)
+    demos = load_demos()
+    frames = torch.as_tensor(demos.frames)
+    assert frames.shape[1] == 24
+    mean, std = torch.cat([frames.mean(0)] * 2), torch.cat([frames.std(0).clamp_min(1e-3)] * 2)
+    disc = P.Discriminator(24, (1024, 256), mean, std)
+    rng = np.random.default_rng(0)
+    ds, ds2 = (torch.as_tensor(x) for x in demos.sample_pairs(256, rng))
+    ps, ps2 = ds + 0.3 * torch.randn_like(ds), ds2 + 0.3 * torch.randn_like(ds2)
+    loss, d = P.discriminator_loss(disc, ds, ds2, ps, ps2, gp_coef=5.0)
+    assert torch.isfinite(loss) and torch.isfinite(d["grad_penalty"]) and d["grad_penalty"] > 0
+    assert loss.item() == pytest.approx(d["bce"].item() + 5.0 * d["grad_penalty"].item(), rel=1e-5)
+    loss.backward()  # the penalty is differentiable w.r.t. the discriminator's weights
+    assert all(torch.isfinite(p.grad).all() for p in disc.parameters())
+    # a constant discriminator (last layer zeroed) has zero input gradient: the penalty sees it
+    with torch.no_grad():
+        disc.net[-1].weight.zero_()
+    _, d0 = P.discriminator_loss(disc, ds, ds2, ps, ps2, gp_coef=5.0)
+    assert d0["grad_penalty"].item() == 0.0
+    # a few steps separate demo from policy pairs (accuracy above chance)
+    disc = P.Discriminator(24, (64, 32), mean, std)
+    opt = torch.optim.Adam(disc.parameters(), lr=1e-3)
+    for _ in range(60):
+        loss, d = P.discriminator_loss(disc, ds, ds2, ps, ps2, gp_coef=0.1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert 0.5 * (d["acc_demo"] + d["acc_policy"]).item() > 0.8
+
+
+# ------------------------------------------------------------------------------ projections
+def _pegrad_reference(g_r, g_e):
+    """Algorithm 1 literally, with its if (reference for the branch-free version)."""
+    perp = g_e - (g_r @ g_e) / (g_r @ g_r) * g_r
+    if perp.norm() > g_r.norm():
+        perp = perp * g_r.norm() / perp.norm()
+    return g_r + perp
+
+
+vec = st.lists(st.floats(-10, 10, allow_nan=False, width=64), min_size=6, max_size=6)
+
+
+@settings(max_examples=150, deadline=None)
+@given(vec, vec, st.floats(0.01, 100.0))
+def test_pegrad_projection_properties(a, b, scale):
+    g_r = torch.tensor(a, dtype=torch.float64)
+    g_e = torch.tensor(b, dtype=torch.float64) * scale
+    upd, perp, d = P.pegrad_project(g_r, g_e)
+    assert torch.isfinite(upd).all() and torch.isfinite(perp).all()
+    assert all(torch.isfinite(v) for v in d.values())
+    nr = g_r.norm()
+    assert perp.norm() <= nr * (1 + 1e-9) + 1e-12                   # norm bound
+    assert torch.allclose(upd, g_r + perp)
+    if nr > 1e-3:
+        assert abs(perp @ g_r) <= 1e-9 * nr * max(g_e.norm(), 1.0)  # orthogonality
+        assert torch.allclose(upd, _pegrad_reference(g_r, g_e), atol=1e-9)
+        upd_par, perp_par, _ = P.pegrad_project(g_r, -2.5 * g_r)    # parallel (even opposed) => g_R
+        assert torch.allclose(upd_par, g_r, atol=1e-9) and perp_par.norm() <= 1e-9 * nr
+
+
+def test_pegrad_projection_zero_gradients_are_safe():
+    z = torch.zeros(5)
+    g = torch.tensor([1.0, -2.0, 0.5, 3.0, 0.0])
+    for g_r, g_e, expect in ((z, g, z), (g, z, g), (z, z, z)):
+        upd, perp, d = P.pegrad_project(g_r, g_e)
+        assert torch.isfinite(upd).all() and all(torch.isfinite(v) for v in d.values())
+        assert torch.equal(upd, expect)
+
+
+def test_projections_are_branch_free_under_vmap():
+    """vmap refuses .item() and Python branches on tensor values: both functions must vmap."""
+    gen = torch.Generator().manual_seed(0)
+    G = torch.randn(7, 3, 20, generator=gen)
+    G[0, 0] = 0.0  # a zero top gradient inside the batch
+    upd = torch.func.vmap(lambda g: P.pegrad_project(g[0], g[1])[0])(G)
+    for i in range(7):
+        assert torch.allclose(upd[i], P.pegrad_project(G[i, 0], G[i, 1])[0], atol=1e-6)
+    updc = torch.func.vmap(lambda g: P.chain_project(g)[0])(G)
+    for i in range(7):
+        assert torch.allclose(updc[i], P.chain_project(G[i])[0], atol=1e-6)
+
+
+mat = st.integers(2, 4).flatmap(lambda k: st.lists(
+    st.lists(st.floats(-10, 10, allow_nan=False, width=64), min_size=7, max_size=7), min_size=k, max_size=k))
+
+
+@settings(max_examples=150, deadline=None)
+@given(mat, st.lists(st.floats(0.01, 100.0), min_size=4, max_size=4))
+def test_chain_projection_properties(rows, scales):
+    G = torch.tensor(rows, dtype=torch.float64) * torch.tensor(scales[:len(rows)], dtype=torch.float64)[:, None]
+    upd, perps, d = P.chain_project(G)
+    assert torch.isfinite(upd).all() and torch.isfinite(perps).all()
+    n0 = G[0].norm()
+    assert torch.allclose(upd, G[0] + perps[1:].sum(0))
+    for k in range(1, G.shape[0]):
+        assert perps[k].norm() <= n0 * (1 + 1e-9) + 1e-12             # norm bound by the top
+        for j in range(k):                                            # orthogonal to every higher one
+            assert abs(perps[k] @ G[j]) <= 1e-6 * G[j].norm() * max(G[k].norm(), 1.0) + 1e-9
+    if n0 > 1e-3:  # K = 2 is Algorithm 1
+        assert torch.allclose(P.chain_project(G[:2])[0], P.pegrad_project(G[0], G[1])[0], atol=1e-8)
+
+
+def test_chain_projection_special_cases():
+    g0 = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    g1 = torch.tensor([2.0, 3.0, 0.0, 0.0], dtype=torch.float64)
+    g2 = torch.tensor([5.0, -4.0, 0.5, 0.0], dtype=torch.float64)
+    upd, perps, d = P.chain_project(torch.stack([g0, g1, g2]))
+    assert torch.allclose(perps[1], torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=torch.float64))  # rescaled 3 -> 1
+    assert torch.allclose(perps[2], torch.tensor([0.0, 0.0, 0.5, 0.0], dtype=torch.float64))  # not rescaled
+    assert d["rescaled"].tolist() == [0.0, 1.0, 0.0]
+    # parallel lower gradients contribute nothing; a zero top gradient gives a zero update
+    upd, _, _ = P.chain_project(torch.stack([g0, -3 * g0, 7 * g0]))
+    assert torch.allclose(upd, g0)
+    upd, perps, _ = P.chain_project(torch.stack([torch.zeros(4, dtype=torch.float64), g1, g2]))
+    assert torch.equal(upd, torch.zeros(4, dtype=torch.float64)) and torch.isfinite(perps).all()
+    # a middle gradient in the span of the top adds no direction: g2 is still projected correctly
+    upd, perps, _ = P.chain_project(torch.stack([g0, 2 * g0, g2]))
+    assert torch.allclose(perps[2], torch.tensor([0.0, -4.0, 0.5, 0.0], dtype=torch.float64) / math.hypot(4, 0.5))
+
+
+# ------------------------------------------------------------------------------ end to end
+@pytest.mark.parametrize("method", ["pegrad", "lambda", "penalty", "pegrad-chain"])
+def test_end_to_end_each_method(tmp_path, method):
+    d = str(tmp_path / method)
+    extra = ["--eval-every", "64", "--eval-episodes", "1", "--stand-burnin-s", "0.1", "--stand-seconds", "0.3",
+             "--walk-distance", "0.05", "--walk-startup-s", "0.1", "--walk-slowdown-s", "0.1"] \
+        if method == "pegrad" else ["--eval-every", "0"]
+    run(TINY + ["--method", method, "--total-timesteps", "128", "--run-dir", d, "--checkpoint-every", "64"] + extra)
+    s = scalars(d)
+    tags = {t for t, _ in s}
+    steps = sorted({st_ for t, st_ in s if t == "losses/disc_loss"})
+    assert steps == [64, 128]  # two PPO updates, logged at the env step
+    need = {"charts/SPS", "losses/entropy", "losses/approx_kl", "losses/disc_loss", "losses/disc_grad_penalty",
+            "disc/accuracy", "disc/acc_demo", "disc/acc_policy", "charts/style_reward", "charts/energy_per_step",
+            "losses/value_loss_task"}
+    if method in ("pegrad", "lambda", "pegrad-chain"):
+        need |= {"losses/value_loss_energy"}
+    if method in ("pegrad", "pegrad-chain"):
+        need |= {"pegrad/cos_gr_ge", "pegrad/norm_gr", "pegrad/norm_ge", "pegrad/norm_ge_perp", "pegrad/rescale_frac"}
+    else:
+        assert not any(t.startswith("pegrad/") for t in tags)
+    if method == "pegrad-chain":
+        need |= {"losses/value_loss_style", "pegrad/cos_task_style", "pegrad/norm_style_perp"}
+    if method == "pegrad":
+        need |= {"eval/return", "eval/energy", "eval/energy_per_step", "eval/length", "eval/stand/torque",
+                 "eval/stand/power", "eval/stand/success", "eval/walk/torque", "eval/walk/success",
+                 "eval/walk/speed_error"}
+        assert os.path.isfile(os.path.join(d, "checkpoints", "best.pt"))
+    assert need <= tags, need - tags
+    assert all(math.isfinite(v) for v in s.values())
+    if method in ("pegrad", "pegrad-chain"):
+        assert all(s[("pegrad/norm_ge_perp", k)] <= s[("pegrad/norm_gr", k)] * (1 + 1e-5) for k in (64, 128))
+    assert os.path.isfile(os.path.join(d, "DONE"))
+    ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=False)
+    assert ck["script"] == "ppo_pegrad_go2" and ck["global_step"] == 128 and ck["env_id"] == "go2-saw"
+    assert ck["args"]["method"] == method and isinstance(ck["env_options"], dict)
+    pol = P.load_policy(ck)
+    a = pol(np.zeros((3, 48), np.float32))
+    assert a.shape == (3, 12) and np.isfinite(a).all()
+
+
+def test_penalty_weight_enters_the_reward():
+    """--torque-penalty w adds w * (-dt ||tau||^2): the env's torque term rescaled to weight w."""
+    from envs.go2 import Go2VecEnv
+    venv = Go2VecEnv(num_envs=2, seed=0, num_threads=1)
+    venv.reset()
+    _, r, _, _, info = venv.step(np.ones((2, 12)))
+    tt = P.torque_term(info, venv)
+    assert np.all(tt < 0)
+    assert np.allclose(P.PAPER_TORQUE_WEIGHT * tt, info["reward_terms"]["torque"])
+    args = P.Args(method="penalty", torque_penalty=0.001)
+    task, style = torch.tensor([[1.0, 2.0]]), torch.tensor([[0.1, 0.2]])
+    rew = P.objective_rewards("penalty", task, style, torch.tensor([[30.0, 40.0]]), torch.tensor([tt]).float(), args)
+    assert torch.allclose(rew[..., 0], task + style + 0.001 * torch.tensor([tt]).float())
+    rew = P.objective_rewards("pegrad", task, style, torch.tensor([[30.0, 40.0]]), torch.tensor([tt]).float(), args)
+    assert torch.allclose(rew, torch.tensor([[[1.1, 30e-3], [2.2, 40e-3]]]))  # no torque penalty in pegrad
+
+
+def test_export_round_trip(tmp_path):
+    from envs.go2 import Go2VecEnv
+    d = str(tmp_path / "exp")
+    run(TINY + ["--method", "pegrad", "--total-timesteps", "64", "--run-dir", d, "--eval-every", "0", "--export"])
+    meta = json.load(open(os.path.join(d, "export", "policy.json")))
+    ts = torch.jit.load(os.path.join(d, "export", "policy.pt"))
+    ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=False)
+    pol = P.load_policy(ck)
+    obs = np.random.default_rng(0).normal(size=(16, 48)).astype(np.float32) * 3
+    with torch.no_grad():
+        a_ts = ts(torch.as_tensor(obs)).numpy()
+    np.testing.assert_allclose(a_ts, pol(obs), rtol=1e-5, atol=1e-6)
+    # the normaliser is inside: the exported net differs from the raw actor on raw observations
+    actor = P.Actor(48, 12, (32, 32))
+    actor.load_state_dict(ck["actor"])
+    with torch.no_grad():
+        assert not np.allclose(actor.mean(torch.as_tensor(obs)).numpy(), a_ts, atol=1e-4)
+    v = Go2VecEnv(num_envs=1, seed=0, num_threads=1)
+    assert np.allclose(meta["default_dof_pos"], v.default_dof_pos)
+    assert np.allclose(meta["kp"], v.kp) and np.allclose(meta["kd"], v.kd)
+    assert np.allclose(meta["action_scale"], v.action_scale) and meta["dt"] == v.dt
+    assert meta["obs_dim"] == 48 and meta["obs_layout"][-1]["slice"] == [36, 48]
+    assert meta["files"]["torchscript"].endswith("policy.pt")
+
+
+def test_resume_continues_exactly(tmp_path):
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    common = TINY + ["--method", "pegrad-chain", "--eval-every", "0", "--checkpoint-every", "64"]
+    run(common + ["--total-timesteps", "192", "--run-dir", a])
+    run(common + ["--total-timesteps", "128", "--run-dir", b])
+    run(["--resume", b, "--total-timesteps", "192"])
+    sa, sb = scalars(a), scalars(b)
+    keys = [k for k in sa if k[1] == 192 and k[0] != "charts/SPS"]
+    assert len(keys) > 20 and ("losses/value_loss_energy", 192) in keys
+    for k in keys:
+        assert sa[k] == sb[k], (k, sa[k], sb[k])
+    ca = torch.load(os.path.join(a, "checkpoints", "last.pt"), weights_only=False)
+    cb = torch.load(os.path.join(b, "checkpoints", "last.pt"), weights_only=False)
+    for name in ca["actor"]:
+        assert torch.equal(ca["actor"][name], cb["actor"][name])
+
+
+# ------------------------------------------------------------------------------ CLI
+@pytest.mark.parametrize("argv, needle", [
+    (["--method", "sgd"], "valid choices: pegrad, lambda, penalty, pegrad-chain"),
+    (["--lam", "-0.5"], "--lam must be"),
+    (["--torque-penalty", "-1"], "--torque-penalty must be"),
+    (["--num-envs", "0"], "--num-envs must be"),
+    (["--energy", "joules"], "abs_torque, mech_power"),
+    (["--num-envs", "6", "--num-steps", "1", "--num-minibatches", "4"], "divisible"),
+])
+def test_bad_cli_in_process(argv, needle):
+    with pytest.raises(SystemExit) as e:
+        P.parse_args(argv)
+    msg = str(e.value.code)
+    assert msg.startswith("error: ") and needle in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("argv", [["--method", "nope"], ["--num-envs", "abc"], ["--resume", "/no/such/dir"]])
+def test_bad_cli_one_line_no_traceback(argv):
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "ppo_pegrad_go2.py"), *argv], capture_output=True,
+                       text=True, cwd=ROOT, timeout=120)
+    assert p.returncode != 0
+    lines = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), p.stdout + p.stderr
+    assert "Traceback" not in p.stderr
