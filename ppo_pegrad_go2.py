@@ -5,17 +5,23 @@ Training") in simulation: a velocity-tracking Go2 controller trained with PPO on
 MuJoCo simulator ``envs.go2.Go2VecEnv``, an adversarial motion prior (AMP) for natural gaits,
 and one of four ways of handling the energy objective (``--method``):
 
-* ``pegrad``       two critics (task return incl. style, discounted energy); the gradients of
+* ``pegrad``       two value functions (task return incl. style, discounted energy); the gradients of
                    the task surrogate g_R and of the energy surrogate g_E over the flattened
                    policy parameters are combined by Algorithm 1 (project g_E orthogonal to
                    g_R, rescale to at most ||g_R||, step along g_R + g_E_perp). No torque penalty.
-* ``lambda``       two critics, one scalarised advantage A_r - lam * A_e (Appendix "MO-PPO").
-* ``penalty``      the paper's AMP+PPO baseline: one critic, torque penalty
+* ``lambda``       two value functions, one scalarised advantage A_r - lam * A_e (Appendix "MO-PPO").
+* ``penalty``      the paper's AMP+PPO baseline: one value function, torque penalty
                    -w ||tau||^2 in the reward (``--torque-penalty w``, paper 0.0002; 0 = lambda 0).
 * ``pegrad-chain`` beyond the paper (its future work): ordered objectives task > style > energy,
-                   each with its own critic; every lower gradient is Gram-Schmidt-projected
+                   each with its own value function; every lower gradient is Gram-Schmidt-projected
                    orthogonal to the span of all higher ones and rescaled to at most the norm
                    of the highest.
+
+The actor and the critic are separate networks (the projection touches only the policy's
+parameters); the critic is one MLP trunk with a value head per objective (``--separate-critics``:
+one MLP per objective). Every objective gets its own GAE (truncation bootstraps from
+``info["final_obs"]``, termination does not), its own advantage normalisation and its own
+clipped surrogate.
 
     python ppo_pegrad_go2.py --method pegrad                      # train (paper's settings)
     python ppo_pegrad_go2.py --resume runs/<dir>                  # continue a run exactly
@@ -139,7 +145,9 @@ class Args:
     actor_hidden: tuple[int, ...] = (512, 256, 128)
     """hidden sizes of the actor MLP (ELU)"""
     critic_hidden: tuple[int, ...] = (512, 256, 128)
-    """hidden sizes of every critic MLP (ELU)"""
+    """hidden sizes of the critic MLP (ELU)"""
+    separate_critics: bool = False
+    """one independent critic MLP per objective instead of one trunk with a value head per objective"""
     init_noise_std: float = 1.0
     """initial action standard deviation (state-independent, learned)"""
     norm_obs: bool = True
@@ -348,11 +356,16 @@ class Actor(nn.Module):
 
 
 class Critics(nn.Module):
-    """K separate value networks (one per objective): (B, obs) -> (B, K)."""
+    """Value functions of the K objectives: (B, obs) -> (B, K).
 
-    def __init__(self, obs_dim: int, hidden, k: int):
+    Default: one MLP trunk with K linear value heads (a critic costs the same for one objective
+    or three); ``separate=True``: K independent MLPs. Either way the critics share nothing with
+    the actor, so the projection touches only the policy's parameters.
+    """
+
+    def __init__(self, obs_dim: int, hidden, k: int, separate: bool = False):
         super().__init__()
-        self.nets = nn.ModuleList([mlp(obs_dim, hidden, 1) for _ in range(k)])
+        self.nets = nn.ModuleList([mlp(obs_dim, hidden, 1) for _ in range(k)] if separate else [mlp(obs_dim, hidden, k)])
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.cat([n(obs) for n in self.nets], dim=-1)
@@ -826,7 +839,7 @@ def main(args: Args) -> str:
     amp_mean = torch.cat([frames.mean(0)] * 2)
     amp_std = torch.cat([frames.std(0).clamp_min(1e-3)] * 2)
     actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_noise_std).to(device)
-    critics = Critics(obs_dim, args.critic_hidden, K).to(device)
+    critics = Critics(obs_dim, args.critic_hidden, K, args.separate_critics).to(device)
     disc = Discriminator(amp_dim, args.disc_hidden, amp_mean, amp_std).to(device)
     obs_rms = RunningMeanStd(obs_dim).to(device)
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -921,6 +934,7 @@ def main(args: Args) -> str:
         ep_r, ep_l, ep_e = [], [], []
 
         # ---------------- rollout ----------------
+        t_roll = time.time()
         for step in range(T):
             global_step += N
             raw = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
@@ -958,6 +972,8 @@ def main(args: Args) -> str:
             last_v = critics(obs_rms(raw) if args.norm_obs else raw)
         nextval_buf = bootstrap_values(val_buf, finalval_buf, last_v, term_buf | trunc_buf)
 
+        t_roll = time.time() - t_roll
+        t_upd = time.time()
         # ---------------- style reward, objectives, GAE ----------------
         with torch.no_grad():
             logits = disc(amp_s_buf.reshape(-1, amp_dim), amp_s2_buf.reshape(-1, amp_dim)).reshape(T, N)
@@ -1080,7 +1096,10 @@ def main(args: Args) -> str:
             if args.target_kl is not None and approx_kl.item() > args.target_kl:
                 break
 
+        t_upd = time.time() - t_upd
         # ---------------- logging ----------------
+        writer.add_scalar("charts/rollout_seconds", t_roll, global_step)
+        writer.add_scalar("charts/update_seconds", t_upd, global_step)
         means = {k: torch.stack(v).float().mean().item() for k, v in stats.items()}
         for k, v in means.items():
             if k.startswith("pegrad/"):
@@ -1102,7 +1121,7 @@ def main(args: Args) -> str:
             writer.add_scalar("charts/episodic_energy_per_step", float(np.mean(np.asarray(ep_e) / np.maximum(ep_l, 1))), global_step)
         sps = int((global_step - start_step) / max(time.time() - start_time - eval_time, 1e-9))  # training only
         writer.add_scalar("charts/SPS", sps, global_step)
-        print(f"iter {iteration}/{num_iterations} step {global_step} SPS {sps} "
+        print(f"iter {iteration}/{num_iterations} step {global_step} SPS {sps} (rollout {t_roll:.1f}s update {t_upd:.1f}s) "
               f"task_r/step {task_buf.mean().item():.4f} style/step {style_buf.mean().item():.4f} "
               f"energy/step {energy_buf.mean().item():.2f} disc_acc {0.5 * (means['disc_acc_demo'] + means['disc_acc_policy']):.2f}"
               + (f" ep_return {np.mean(ep_r):.2f} ep_len {np.mean(ep_l):.0f}" if ep_r else ""), flush=True)

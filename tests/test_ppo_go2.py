@@ -190,7 +190,8 @@ def test_chain_projection_properties(rows, scales):
     for k in range(1, G.shape[0]):
         assert perps[k].norm() <= n0 * (1 + 1e-9) + 1e-12             # norm bound by the top
         for j in range(k):                                            # orthogonal to every higher one
-            assert abs(perps[k] @ G[j]) <= 1e-6 * G[j].norm() * max(G[k].norm(), 1.0) + 1e-9
+            # (a higher gradient within rel_tol = 1e-5 of the span above it adds no direction)
+            assert abs(perps[k] @ G[j]) <= 2e-5 * G[j].norm() * max(G[k].norm(), 1.0) + 1e-9
     if n0 > 1e-3:  # K = 2 is Algorithm 1
         assert torch.allclose(P.chain_project(G[:2])[0], P.pegrad_project(G[0], G[1])[0], atol=1e-8)
 
@@ -265,9 +266,9 @@ def test_penalty_weight_enters_the_reward():
     assert np.allclose(P.PAPER_TORQUE_WEIGHT * tt, info["reward_terms"]["torque"])
     args = P.Args(method="penalty", torque_penalty=0.001)
     task, style = torch.tensor([[1.0, 2.0]]), torch.tensor([[0.1, 0.2]])
-    rew = P.objective_rewards("penalty", task, style, torch.tensor([[30.0, 40.0]]), torch.tensor([tt]).float(), args)
-    assert torch.allclose(rew[..., 0], task + style + 0.001 * torch.tensor([tt]).float())
-    rew = P.objective_rewards("pegrad", task, style, torch.tensor([[30.0, 40.0]]), torch.tensor([tt]).float(), args)
+    rew = P.objective_rewards("penalty", task, style, torch.tensor([[30.0, 40.0]]), torch.as_tensor(tt[None]).float(), args)
+    assert torch.allclose(rew[..., 0], task + style + 0.001 * torch.as_tensor(tt[None]).float())
+    rew = P.objective_rewards("pegrad", task, style, torch.tensor([[30.0, 40.0]]), torch.as_tensor(tt[None]).float(), args)
     assert torch.allclose(rew, torch.tensor([[[1.1, 30e-3], [2.2, 40e-3]]]))  # no torque penalty in pegrad
 
 
@@ -303,7 +304,8 @@ def test_resume_continues_exactly(tmp_path):
     run(common + ["--total-timesteps", "128", "--run-dir", b])
     run(["--resume", b, "--total-timesteps", "192"])
     sa, sb = scalars(a), scalars(b)
-    keys = [k for k in sa if k[1] == 192 and k[0] != "charts/SPS"]
+    timing = ("charts/SPS", "charts/rollout_seconds", "charts/update_seconds")  # wall-clock, not state
+    keys = [k for k in sa if k[1] == 192 and k[0] not in timing]
     assert len(keys) > 20 and ("losses/value_loss_energy", 192) in keys
     for k in keys:
         assert sa[k] == sb[k], (k, sa[k], sb[k])
