@@ -514,8 +514,8 @@ def _one_line(text: str) -> str:
 # ============================================================================================
 
 def env_options(args: Args) -> dict:
-    return {"energy": args.energy, "domain_randomization": args.domain_randomization,
-            "obs_noise": args.obs_noise, "demo_path": args.demo_path}
+    """Extra ``envs.make_env("go2-saw", energy=args.energy, **options)`` kwargs of the training env."""
+    return {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
 
 
 def save_atomic(obj, path: str) -> None:
