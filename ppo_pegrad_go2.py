@@ -102,7 +102,7 @@ class Args:
     method: str = "pegrad"
     """pegrad | lambda | penalty | pegrad-chain"""
     lam: float = 0.01
-    """lambda method only: weight of the energy advantage, A = A_r - lam * A_e (energy in its own units, like a penalty weight)"""
+    """lambda method only: A = A_r - lam * A_e, with A_e the advantage of dt * energy (energy weighted like the env's reward terms, as a penalty -lam * dt * energy would be)"""
     torque_penalty: float = PAPER_TORQUE_WEIGHT
     """penalty method only: weight w of the reward term -w * ||tau||^2 (paper 0.0002; 0 gives the lambda=0 baseline)"""
     energy_scale: float = 1e-3
@@ -427,6 +427,15 @@ def objective_rewards(method: str, task_r, style_r, energy, torque_term, args) -
     if method == "pegrad-chain":
         return torch.stack([task_r, style_r, e], -1)
     return torch.stack([task_r + style_r, e], -1)
+
+
+def scalarised_advantage(adv: torch.Tensor, lam: float, reward_dt: float, energy_scale: float) -> torch.Tensor:
+    """``lambda`` method: A_r - lam * A_e (Appendix "Multi-Objective PPO").
+
+    adv (..., 2) = (task advantage, advantage of energy * energy_scale). The energy is weighted
+    like every env reward term (x dt) and in its own units, so by the linearity of GAE this is
+    exactly the advantage of the penalised reward r - lam * dt * e (tested)."""
+    return adv[..., 0] - lam * reward_dt * adv[..., 1] / energy_scale
 
 
 def validate(args: Args) -> None:
@@ -1006,8 +1015,7 @@ def main(args: Args) -> str:
                     acc("clipfrac", ((ratio - 1.0).abs() > args.clip_coef).float().mean())
                 a_mb = b_adv[mb]
                 if args.method == "lambda":
-                    # scalarise in the energy's own units (energy critic sees energy * energy_scale)
-                    a_mb = (a_mb[:, 0] - args.lam * a_mb[:, 1] / args.energy_scale).unsqueeze(-1)
+                    a_mb = scalarised_advantage(a_mb, args.lam, reward_dt, args.energy_scale).unsqueeze(-1)
                     sg = torch.ones(1, device=device)
                 else:
                     sg = signs
@@ -1126,17 +1134,16 @@ def main(args: Args) -> str:
               f"energy/step {energy_buf.mean().item():.2f} disc_acc {0.5 * (means['disc_acc_demo'] + means['disc_acc_policy']):.2f}"
               + (f" ep_return {np.mean(ep_r):.2f} ep_len {np.mean(ep_l):.0f}" if ep_r else ""), flush=True)
 
-        if global_step // ck_every > (global_step - batch_size) // ck_every:
-            checkpoint(os.path.join(run_dir, "checkpoints", "last.pt"))
         if args.eval_every > 0 and global_step - last_eval_step >= args.eval_every:
             last_eval_step = global_step
             run_eval(global_step)
+        if global_step // ck_every > (global_step - batch_size) // ck_every:
+            checkpoint(os.path.join(run_dir, "checkpoints", "last.pt"))
 
-    final = checkpoint(os.path.join(run_dir, "checkpoints", "last.pt"))
     if args.eval_every > 0 and last_eval_step != global_step and global_step > 0:
         last_eval_step = global_step
         run_eval(global_step)
-        final = checkpoint(os.path.join(run_dir, "checkpoints", "last.pt"))
+    final = checkpoint(os.path.join(run_dir, "checkpoints", "last.pt"))
     if args.export:
         meta = export_policy(final, venv, os.path.join(run_dir, "export"))
         print(f"exported: {json.dumps(meta['files'])}")

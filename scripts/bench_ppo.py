@@ -50,6 +50,7 @@ def train_sps(method: str, a) -> float:
             "--checkpoint-every", str(10 ** 12), "--no-cuda"]
     if a.env_threads:
         argv += ["--env-threads", str(a.env_threads)]
+    argv += ["--num-threads", str(a.torch_threads)]
     P.main(P.parse_args(argv))
     ea = EventAccumulator(glob.glob(os.path.join(d, "events.*"))[0])
     ea.Reload()
@@ -67,10 +68,12 @@ def main():
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--raw-steps", type=int, default=200)
-    p.add_argument("--env-threads", type=int, default=None)
+    p.add_argument("--env-threads", type=int, default=None, help="simulator threads (default: the env's)")
+    p.add_argument("--torch-threads", type=int, default=1,
+                   help="torch threads of the training runs (1: best on a shared, oversubscribed machine)")
     a = p.parse_args()
     import torch
-    print(f"machine: {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, "
+    print(f"machine: {os.cpu_count()} CPUs, torch threads {a.torch_threads}, "
           f"load average {os.getloadavg()[0]:.2f} (shared machine: other jobs change the numbers)")
     res = {"raw": [], "pegrad": [], "penalty": []}
     for r in range(a.rounds):

@@ -80,6 +80,22 @@ def test_gae_truncation_and_termination_hand_computed():
     assert math.isclose(adv2[0, 1, 1].item(), 2 - 3.0, abs_tol=1e-6)
 
 
+def test_lambda_scalarisation_is_the_penalised_reward_advantage():
+    """A_r - lam A_e equals the GAE of r - lam * dt * e (GAE is linear in reward and value)."""
+    gen = torch.Generator().manual_seed(1)
+    T, N, lam, dt, scale = 6, 3, 0.05, 0.02, 1e-3
+    r, e = torch.randn(T, N, generator=gen, dtype=torch.float64), 50 + torch.randn(T, N, generator=gen, dtype=torch.float64)
+    vr, ve = torch.randn(T + 1, N, generator=gen, dtype=torch.float64), torch.randn(T + 1, N, generator=gen, dtype=torch.float64)
+    term = torch.zeros(T, N, dtype=torch.bool); term[2, 0] = True
+    trunc = torch.zeros(T, N, dtype=torch.bool); trunc[4, 1] = True
+    adv, _ = P.gae(torch.stack([r, scale * e], -1), torch.stack([vr[:-1], ve[:-1]], -1),
+                   torch.stack([vr[1:], ve[1:]], -1), term, trunc, 0.99, 0.95)
+    pen, _ = P.gae(r - lam * dt * e, vr[:-1] - lam * dt * ve[:-1] / scale, vr[1:] - lam * dt * ve[1:] / scale,
+                   term, trunc, 0.99, 0.95)
+    assert torch.allclose(P.scalarised_advantage(adv, lam, dt, scale), pen, atol=1e-10)
+    assert not torch.allclose(P.scalarised_advantage(adv, 2 * lam, dt, scale), pen, atol=1e-3)
+
+
 # ------------------------------------------------------------------------------ AMP
 def test_style_reward_formula():
     logits = torch.tensor([-30.0, -3.0, -0.5, 0.0, 0.7, 4.0, 12.0, 80.0], dtype=torch.float64)
