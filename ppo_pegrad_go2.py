@@ -618,7 +618,8 @@ def export_policy(ckpt: dict, venv, out_dir: str) -> dict:
         "kp": arr(venv.kp), "kd": arr(venv.kd), "action_scale": arr(venv.action_scale),
         "torque_limits": arr(venv.torque_limits), "dt": float(venv.dt),
         "control": "q_target = default_dof_pos + action_scale * action; tau = clip(kp (q_target - q) - kd qd, +-torque_limits)",
-        "normaliser_included": True, "files": written,
+        "normaliser_included": True,
+        "files": {k: (os.path.basename(v) if isinstance(v, str) and k != "onnx_skipped" else v) for k, v in written.items()},
     }
     with open(os.path.join(out_dir, "policy.json"), "w") as f:
         json.dump(meta, f, indent=2)

@@ -58,7 +58,10 @@ def train_sps(method: str, a) -> float:
     steps = [e.step for e in ea.Scalars("charts/SPS")]
     # SPS of iterations 2..n only: (steps_n - steps_1) / (time_n - time_1) from the cumulative SPS
     t = [s / v for s, v in zip(steps, sps)]
-    return (steps[-1] - steps[0]) / (t[-1] - t[0]) if len(steps) > 1 else sps[-1]
+    rate = (steps[-1] - steps[0]) / (t[-1] - t[0]) if len(steps) > 1 else sps[-1]
+    roll = float(np.mean([e.value for e in ea.Scalars("charts/rollout_seconds")][1:] or [np.nan]))
+    upd = float(np.mean([e.value for e in ea.Scalars("charts/update_seconds")][1:] or [np.nan]))
+    return rate, roll, upd
 
 
 def main():
@@ -76,11 +79,14 @@ def main():
     print(f"machine: {os.cpu_count()} CPUs, torch threads {a.torch_threads}, "
           f"load average {os.getloadavg()[0]:.2f} (shared machine: other jobs change the numbers)")
     res = {"raw": [], "pegrad": [], "penalty": []}
+    phases = {"pegrad": [], "penalty": []}
     for r in range(a.rounds):
         res["raw"].append(raw_sim_sps(a.num_envs, a.raw_steps, a.env_threads))
         order = ("pegrad", "penalty") if r % 2 == 0 else ("penalty", "pegrad")
         for m in order:
-            res[m].append(train_sps(m, a))
+            rate, roll, upd = train_sps(m, a)
+            res[m].append(rate)
+            phases[m].append((roll, upd))
         print(f"round {r + 1}: raw {res['raw'][-1]:.0f}  pegrad {res['pegrad'][-1]:.0f}  penalty {res['penalty'][-1]:.0f}",
               flush=True)
     med = {k: float(np.median(v)) for k, v in res.items()}
@@ -90,6 +96,9 @@ def main():
     for k, name in (("raw", "raw simulator (random a)"), ("penalty", "train: penalty"), ("pegrad", "train: pegrad")):
         print(f"{name:<28} | {med[k]:>9.0f} | {med[k] / med['raw']:>10.3f}")
     print(f"\npegrad / penalty = {med['pegrad'] / med['penalty']:.3f}  (target >= 0.95)")
+    print("per iteration (median over rounds): " + ", ".join(
+        f"{m} rollout {np.median([p[0] for p in phases[m]]):.2f} s, update {np.median([p[1] for p in phases[m]]):.2f} s"
+        for m in ("penalty", "pegrad")))
 
 
 if __name__ == "__main__":

@@ -310,7 +310,7 @@ def test_export_round_trip(tmp_path):
     assert np.allclose(meta["kp"], v.kp) and np.allclose(meta["kd"], v.kd)
     assert np.allclose(meta["action_scale"], v.action_scale) and meta["dt"] == v.dt
     assert meta["obs_dim"] == 48 and meta["obs_layout"][-1]["slice"] == [36, 48]
-    assert meta["files"]["torchscript"].endswith("policy.pt")
+    assert meta["files"]["torchscript"] == "policy.pt"  # relative to the export dir
 
 
 def test_resume_continues_exactly(tmp_path):
