@@ -70,7 +70,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (torch, numpy, the simulator, the demonstration sampler)"""
     torch_deterministic: bool = True
-    """set `torch.backends.cudnn.deterministic` and deterministic algorithms"""
+    """set `torch.backends.cudnn.deterministic` (CleanRL; CPU runs are deterministic anyway)"""
     cuda: bool = True
     """use CUDA for the networks when it is available (the simulator runs on the CPU)"""
     run_dir: Optional[str] = None
