@@ -640,16 +640,6 @@ def _eval_env(args: Args, n: int, seed: int, command):
                      domain_randomization=False, obs_noise=False)
 
 
-def _restart_episode_clock(venv) -> None:
-    """Restart the env's episode clock (time-limit truncation only) so that a measurement
-    window after a burn-in fits inside one episode. Go2VecEnv has no public hook for this;
-    its per-env step counter is ``_task.episode_step`` (with a fixed command and no domain
-    randomisation it governs nothing but the 20 s truncation)."""
-    task = getattr(venv, "_task", None)
-    if task is not None and hasattr(task, "episode_step"):
-        task.episode_step[:] = 0
-
-
 def evaluate(policy, args: Args, seed: int) -> dict:
     """Standing, walking and return protocols with the deterministic policy; returns flat metrics.
 
@@ -676,7 +666,7 @@ def evaluate(policy, args: Args, seed: int) -> dict:
     burn, meas = int(round(args.stand_burnin_s / dt)), int(round(args.stand_seconds / dt))
     for t in range(burn + meas):
         if t == burn:
-            _restart_episode_clock(venv)
+            venv.restart_episode_clock()
         obs, _, term, trunc, info = venv.step(policy(obs))
         fell |= term & measuring
         if t >= burn:
@@ -762,48 +752,17 @@ def format_eval(m: dict, step: int) -> str:
 # Training
 # ============================================================================================
 
-_TASK_ARRAYS = ("commands", "last_actions", "air_time", "last_contact", "episode_step", "ep_return", "ep_energy")
-
-
 def env_state(venv) -> dict:
-    """Full simulator state for an exact resume.
-
-    Uses ``venv.get_state()`` when the env provides one; otherwise it reads the state of
-    ``envs.go2.Go2VecEnv`` (physics state vectors, the task's per-env arrays, the per-env random
-    streams, the randomised model parameters). Nothing else in the env changes between steps.
-    """
-    if hasattr(venv, "get_state"):
-        return {"native": venv.get_state()}
-    t = venv._task
-    st = {"sim_state": t.sim.state.copy(), "rngs": [r.bit_generator.state for r in t.rngs],
-          "fixed_command": None if t.fixed_command is None else np.array(t.fixed_command)}
-    st.update({k: np.array(getattr(t, k)) for k in _TASK_ARRAYS})
-    if t.sim._per_env_models:
-        st["models"] = [(m.geom_friction.copy(), m.body_mass.copy(), m.body_inertia.copy()) for m in t.sim.models]
-    return st
+    """Full simulator state for an exact resume (``Go2VecEnv.get_state``)."""
+    return venv.get_state()
 
 
 def restore_env(venv, st: dict) -> None:
     """Inverse of :func:`env_state` on a freshly built env of the same size and options."""
-    if "native" in st:
-        venv.set_state(st["native"])
-        return
-    t = venv._task
-    if st["sim_state"].shape != t.sim.state.shape:
-        raise SystemExit(f"error: checkpoint holds {st['sim_state'].shape[0]} envs, this run has {t.sim.state.shape[0]}")
-    for k in _TASK_ARRAYS:
-        getattr(t, k)[...] = st[k]
-    t.fixed_command = st["fixed_command"]
-    for r, s_ in zip(t.rngs, st["rngs"]):
-        r.bit_generator.state = s_
-    if "models" in st:
-        for i, (fr, ms, inn) in enumerate(st["models"]):
-            m = t.sim.models[i]
-            m.geom_friction[:], m.body_mass[:], m.body_inertia[:] = fr, ms, inn
-            t.sim.set_const(i)
-    for i in range(t.n):
-        t.sim.set_state(i, st["sim_state"][i, t.sim._qpos_sl], st["sim_state"][i, t.sim._qvel_sl])
-    t.sim.state[:] = st["sim_state"]
+    try:
+        venv.set_state(st)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 def torque_term(info, venv) -> np.ndarray:

@@ -681,6 +681,46 @@ class Go2VecEnv:
             else:
                 self._task.fixed_command = c[0].copy()
 
+    def restart_episode_clock(self) -> None:
+        """Restart every env's episode step counter (the 20 s truncation clock) without a reset,
+        so an evaluation window after a burn-in fits in one episode (PPO's standing protocol)."""
+        self._task.episode_step[:] = 0
+
+    # ------------------------------------------------------- checkpointing
+    _TASK_ARRAYS = ("commands", "last_actions", "air_time", "last_contact", "episode_step", "ep_return",
+                    "ep_energy")
+
+    def get_state(self) -> dict:
+        """Everything needed to continue exactly: physics state vectors, the task's per-env
+        arrays, the per-env random streams and the randomised model parameters."""
+        t = self._task
+        st = {"sim_state": t.sim.state.copy(), "rngs": [r.bit_generator.state for r in t.rngs],
+              "fixed_command": None if t.fixed_command is None else np.array(t.fixed_command)}
+        st.update({k: np.array(getattr(t, k)) for k in self._TASK_ARRAYS})
+        if t.sim._per_env_models:
+            st["models"] = [(m.geom_friction.copy(), m.body_mass.copy(), m.body_inertia.copy())
+                            for m in t.sim.models]
+        return st
+
+    def set_state(self, st: dict) -> None:
+        """Inverse of :meth:`get_state` on an env built with the same size and options."""
+        t = self._task
+        if st["sim_state"].shape != t.sim.state.shape:
+            raise _err(f"saved state holds {st['sim_state'].shape[0]} envs, this env has {t.sim.state.shape[0]}")
+        for k in self._TASK_ARRAYS:
+            getattr(t, k)[...] = st[k]
+        t.fixed_command = st["fixed_command"]
+        for r, s_ in zip(t.rngs, st["rngs"]):
+            r.bit_generator.state = s_
+        if "models" in st:
+            for i, (fr, ms, inn) in enumerate(st["models"]):
+                m = t.sim.models[i]
+                m.geom_friction[:], m.body_mass[:], m.body_inertia[:] = fr, ms, inn
+                t.sim.set_const(i)
+        for i in range(t.n):
+            t.sim.set_state(i, st["sim_state"][i, t.sim._qpos_sl], st["sim_state"][i, t.sim._qvel_sl])
+        t.sim.state[:] = st["sim_state"]
+
     def close(self) -> None:
         self._task.sim.close()
 

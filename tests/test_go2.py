@@ -482,3 +482,24 @@ def test_demo_replay_walks_at_commanded_speed():
     assert (up[:, 0] & up[:, 1]).mean() < 0.05
     frames, vel, fell, _, feet_z = gen.replay((0.0, 0.0, 0.0), seconds=2.0, seed=1)
     assert not fell and np.abs(vel[25:]).max() < 0.05 and feet_z[25:].max() < 0.005  # settled, feet down
+
+
+def test_vec_env_state_round_trip_continues_exactly():
+    rng = np.random.default_rng(3)
+    acts = rng.normal(0, 0.5, (60, 2, 12))
+    a = go2.Go2VecEnv(num_envs=2, seed=4)
+    a.reset()
+    for x in acts[:30]:
+        a.step(x)
+    st = a.get_state()
+    b = go2.Go2VecEnv(num_envs=2, seed=99)
+    b.reset()
+    b.set_state(st)
+    for x in acts[30:]:
+        oa, ra, ta, tra, ia = a.step(x)
+        ob, rb, tb, trb, ib = b.step(x)
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(ia["energy"], ib["energy"])
+    with pytest.raises(ValueError, match="saved state holds 2 envs"):
+        go2.Go2VecEnv(num_envs=3, seed=0).set_state(st)
