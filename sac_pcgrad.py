@@ -689,7 +689,29 @@ def main(args: Args) -> None:
     print(f"done: {run_dir}")
 
 
-if __name__ == "__main__":
+def parse_cli(argv=None) -> Args:
+    """tyro, with its boxed parse errors folded into one line."""
+    import contextlib
+    import io
+
     import tyro
 
-    main(tyro.cli(Args))
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        if not e.code:  # --help
+            sys.stderr.write(err.getvalue())
+            raise
+        body = []
+        for line in err.getvalue().splitlines()[1:]:
+            line = line.strip(" \u2502\u256d\u256e\u2570\u256f")
+            if line.startswith("\u2500"):
+                break
+            body.append(line)
+        fail(" ".join(b for b in body if b) + " (see --help)")
+
+
+if __name__ == "__main__":
+    main(parse_cli())

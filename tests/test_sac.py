@@ -227,6 +227,7 @@ def run_cli(*argv):
     (["sac_lambda.py", "--lam", "-0.1"], "--lam must be a finite number >= 0"),
     (["sac_pcgrad.py", "--arch", "transformer"], "unknown --arch 'transformer'; valid choices: simba, mlp"),
     (["sac_pegrad.py", "--resume", "tests/conftest.py"], "cannot read checkpoint"),
+    (["sac_lambda.py", "--total-timesteps", "many"], "Error parsing --total-timesteps"),
 ])
 def test_bad_cli_input_is_one_line(argv, msg):
     p = run_cli(*argv)
