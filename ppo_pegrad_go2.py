@@ -845,7 +845,9 @@ def main(args: Args) -> str:
             torch.cuda.set_rng_state_all(c["cuda_rng"])
         print(f"resumed {run_dir} at step {global_step} (iteration {iteration})")
 
-    writer = SummaryWriter(run_dir, purge_step=global_step if resume_ckpt is not None else None)
+    # on resume, drop what a crashed session logged past the checkpoint (everything logged at the
+    # checkpoint's own step came before the checkpoint was written, so it stays)
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if resume_ckpt is not None else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
 
     def checkpoint(path: str) -> dict:

@@ -502,7 +502,9 @@ def main(args: Args) -> None:
             os.remove(done_file)  # the run is being extended: not done until it reaches the new budget
         print(f"resumed {run_dir} at step {start_step}")
 
-    writer = SummaryWriter(run_dir, purge_step=start_step if resume_ckpt is not None else None)
+    # on resume, drop what a crashed session logged past the checkpoint (its evaluation at the
+    # checkpoint step itself was logged before the checkpoint was written, so it stays)
+    writer = SummaryWriter(run_dir, purge_step=start_step + 1 if resume_ckpt is not None else None)
     if resume_ckpt is None:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
             f"|{k}|{v}|" for k, v in vars(args).items()))

@@ -186,6 +186,8 @@ def test_resume_continues_exactly(tmp_path):
     assert (part / "DONE").exists()
     sac_pegrad.main(sac_pegrad.Args(resume=str(part), total_timesteps=1300))
     assert (part / "DONE").read_text().strip() == "1300"
+    # the first session's evaluation at the checkpoint step survives the resume
+    assert [st for st, _ in scalars(part)["eval/return"]] == [1100, 1300]
     a, b = scalars(full), scalars(part)
     for tag in ("losses/qf1_loss", "losses/qfe1_loss", "losses/actor_loss", "pegrad/cos_gr_ge"):
         after_a = [(st, v) for st, v in a[tag] if st > 1100]
