@@ -99,7 +99,8 @@ def read_scalars(run_dir: Path) -> dict:
 
 
 def _identify(run_dir: Path, root: Path) -> tuple[str, str, int] | None:
-    parts = run_dir.resolve().relative_to(root.resolve()).parts if run_dir.resolve() != root.resolve() else ()
+    # the path as found under root (not resolved: a symlinked run dir is named by its link)
+    parts = run_dir.relative_to(root).parts if run_dir != root else ()
     if len(parts) >= 3 and SEED_DIR.match(parts[-1]):
         return parts[-3], parts[-2], int(SEED_DIR.match(parts[-1]).group(1))
     m = CLEANRL_NAME.match(run_dir.name)
@@ -113,7 +114,9 @@ def find_runs(roots: list[Path]) -> list[Run]:
     for root in roots:
         if not root.exists():
             raise PlotError(f"{root}: no such folder")
-        dirs = {p.parent for p in root.rglob("events.out.tfevents.*") if p.is_file()}
+        # os.walk(followlinks=True): a sweep assembled from symlinked run dirs is found too
+        dirs = {Path(d) for d, _, files in os.walk(root, followlinks=True)
+                if any(f.startswith("events.out.tfevents.") for f in files)}
         for d in sorted(dirs):
             ident = _identify(d, root)
             if ident is None:

@@ -559,6 +559,20 @@ def test_plot_figures_and_table_equal_the_known_values(plot_sweep, tmp_path, sel
     assert md in p.stdout
 
 
+def test_plot_follows_symlinked_run_dirs(plot_sweep, tmp_path):
+    """A sweep assembled from links to run dirs kept elsewhere is read like a real one."""
+    linked = tmp_path / "linked"
+    for method in ("base", "pegrad"):
+        (linked / "walker-walk" / method).mkdir(parents=True)
+        for seed in KNOWN[method]:
+            (linked / "walker-walk" / method / f"seed{seed}").symlink_to(plot_sweep / "walker-walk" / method / f"seed{seed}")
+    out_l, out_r = tmp_path / "fig_l", tmp_path / "fig_r"
+    sh([PY, REPO / "scripts" / "plot.py", linked, "--out", out_l, "--n-boot", "2000"])
+    sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out_r, "--n-boot", "2000", "--tasks", "walker-walk",
+        "--methods", "base,pegrad"])
+    assert read_summary(out_l / "summary.csv") == read_summary(out_r / "summary.csv")
+
+
 def test_plot_curves_and_resumed_runs(tmp_path):
     import plot
 
