@@ -39,8 +39,9 @@ def run_raw(domain: str, task: str, actions: np.ndarray) -> float:
     return len(ctrls) / (time.perf_counter() - t0)
 
 
-def run_wrapped(env_id: str, actions: np.ndarray) -> float:
-    env = envs.make_env(env_id, seed=0)
+def run_wrapped(env_id: str, actions: np.ndarray, seed: int = 0) -> float:
+    """Steps/s of ``envs.make_env(env_id)`` replaying ``actions`` (resets included)."""
+    env = envs.make_env(env_id, seed=seed)
     env.reset()
     t0 = time.perf_counter()
     for a in actions:

@@ -19,6 +19,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 
@@ -29,18 +30,11 @@ TASKS = ("stand", "walk", "run", "sit_simple")
 
 def bench_env(env_id: str, steps: int = 5000, seed: int = 0) -> float:
     """Env steps per second of ``envs.make_env(env_id)`` under random actions (resets included)."""
-    env = envs.make_env(env_id, seed=seed)
-    env.action_space.seed(seed)
-    actions = [env.action_space.sample() for _ in range(steps)]
-    env.reset()
-    t0 = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    dt = time.perf_counter() - t0
-    env.close()
-    return steps / dt
+    from bench_envs import run_wrapped
+
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-1, 1, (steps,) + envs.make_env(env_id).action_space.shape).astype(np.float32)
+    return run_wrapped(env_id, actions, seed=seed)
 
 
 def bench_raw(task: str, steps: int = 5000, seed: int = 0) -> float:
