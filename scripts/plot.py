@@ -438,24 +438,24 @@ def parse_args(argv=None):
     return args
 
 
+def _keep(runs, field: str, wanted: str):
+    """Runs whose ``field`` (task or method) is in the comma-separated ``wanted``; unknown names are an error."""
+    want = [w.strip() for w in wanted.split(",") if w.strip()]
+    found = sorted({getattr(r, field) for r in runs})
+    bad = [w for w in want if w not in found]
+    if bad:
+        raise PlotError(f"{field}(s) {', '.join(bad)} not found; found: {', '.join(found)}")
+    return [r for r in runs if getattr(r, field) in want]
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         runs = find_runs(args.roots)
         if args.tasks:
-            want = [t.strip() for t in args.tasks.split(",") if t.strip()]
-            found = sorted({r.task for r in runs})
-            bad = [t for t in want if t not in found]
-            if bad:
-                raise PlotError(f"task(s) {', '.join(bad)} not found; found: {', '.join(found)}")
-            runs = [r for r in runs if r.task in want]
+            runs = _keep(runs, "task", args.tasks)
         if args.methods:
-            want = [m.strip() for m in args.methods.split(",") if m.strip()]
-            found = sorted({r.method for r in runs})
-            bad = [m for m in want if m not in found]
-            if bad:
-                raise PlotError(f"method(s) {', '.join(bad)} not found; found: {', '.join(found)}")
-            runs = [r for r in runs if r.method in want]
+            runs = _keep(runs, "method", args.methods)
         keys = {}
         for r in runs:
             k = (r.task, r.method, r.seed)
