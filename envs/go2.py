@@ -165,9 +165,45 @@ def _err(msg: str) -> Exception:
 
 
 # ------------------------------------------------------------------ model
-def load_model(pd: bool = True) -> mujoco.MjModel:
-    """The Go2 MjModel; ``pd=True`` turns the torque motors into the task's clipped PD servos."""
-    m = mujoco.MjModel.from_xml_path(str(XML_PATH))
+#: ``load_model(contacts=...)``: every geom collides (the default), or only the 4 feet and the 3
+#: base geoms, each against the floor (fewer contact pairs and constraint rows for the GPU)
+CONTACT_SETS = ("all", "feet_base")
+BASE_GEOMS = ("base_box", "base_head", "base_chin")
+#: the GPU-friendly model variant: the MuJoCo Warp backend's default, opt-in for the C backends
+#: (``Go2VecEnv(model_options=GPU_MODEL_OPTIONS)``); checked to stand and replay the demos (tests)
+GPU_MODEL_OPTIONS = {"contacts": "feet_base", "iterations": 10, "ls_iterations": 20, "imu_sensors": False}
+#: MuJoCo Warp buffer sizes per world for the feet_base contact set: at most 4 foot + 3 x 4 base
+#: contacts; rows: 12 joint friction losses + 12 joint limits + 4 feet x 6 (condim 6) + 12 base x 1
+WARP_NCONMAX = 24
+WARP_NJMAX = 96
+
+
+def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = None,
+               ls_iterations: int | None = None, imu_sensors: bool = True) -> mujoco.MjModel:
+    """The Go2 MjModel; ``pd=True`` turns the torque motors into the task's clipped PD servos.
+
+    Model options (defaults = go2.xml as written): ``contacts`` one of :data:`CONTACT_SETS`,
+    ``iterations`` / ``ls_iterations`` of the constraint solver, ``imu_sensors=False`` drops the
+    IMU sensors, which the task does not read (the accelerometer costs a post-constraint pass)."""
+    if contacts not in CONTACT_SETS:
+        raise _err(f"unknown contacts {contacts!r}; valid choices: {', '.join(CONTACT_SETS)}")
+    if imu_sensors:
+        m = mujoco.MjModel.from_xml_path(str(XML_PATH))
+    else:
+        spec = mujoco.MjSpec.from_file(str(XML_PATH))
+        for s in list(spec.sensors):
+            if s.name.startswith("imu"):
+                spec.delete(s)
+        m = spec.compile()
+    if contacts == "feet_base":
+        keep = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in FOOT_NAMES + BASE_GEOMS}
+        floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        for g in range(m.ngeom):  # collide iff contype & conaffinity: floor 0/1, kept geoms 1/0
+            m.geom_contype[g], m.geom_conaffinity[g] = (0, 1) if g == floor else ((1, 0) if g in keep else (0, 0))
+    if iterations is not None:
+        m.opt.iterations = int(iterations)
+    if ls_iterations is not None:
+        m.opt.ls_iterations = int(ls_iterations)
     if pd:
         limits = to_actuator_order(TORQUE_LIMITS)
         if not np.allclose(m.actuator_ctrlrange[:, 1], limits):
@@ -234,6 +270,18 @@ def _standing_height(m: mujoco.MjModel, lay: _Layout) -> float:
     return float(1.0 - low)
 
 
+def obs_noise_vector() -> np.ndarray:
+    """(48,) half-widths of the uniform observation noise in observation units (OBS_NOISE x scale)."""
+    return np.concatenate([
+        np.full(3, OBS_NOISE["lin_vel"] * OBS_SCALES["lin_vel"]),
+        np.full(3, OBS_NOISE["ang_vel"] * OBS_SCALES["ang_vel"]),
+        np.full(3, OBS_NOISE["gravity"] * OBS_SCALES["gravity"]),
+        np.zeros(3),
+        np.full(12, OBS_NOISE["dof_pos"] * OBS_SCALES["dof_pos"]),
+        np.full(12, OBS_NOISE["dof_vel"] * OBS_SCALES["dof_vel"]),
+        np.zeros(12)])
+
+
 # ------------------------------------------------------------------ math (batched)
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """(N, 4) unit quaternions (w, x, y, z) -> (N, 3, 3) rotation (body -> world)."""
@@ -270,12 +318,12 @@ class Go2Sim:
     BACKENDS = ("rollout", "loop")
 
     def __init__(self, num_envs: int, backend: str = "rollout", num_threads: int | None = None,
-                 meters: list | None = None):
+                 meters: list | None = None, model_options: dict | None = None):
         if backend not in self.BACKENDS:
             raise _err(f"unknown backend {backend!r}; valid choices: {', '.join(self.BACKENDS)}")
         self.n = int(num_envs)
         self.backend = backend
-        self.base_model = load_model(pd=True)
+        self.base_model = load_model(pd=True, **(model_options or {}))
         self.layout = _layout(self.base_model)
         self.models = [self.base_model]          # one shared model until randomised
         self._per_env_models = False
@@ -388,7 +436,7 @@ class _SaWTask:
     """The SaW task over a :class:`Go2Sim`, with one random stream per env (env i: seed + i)."""
 
     def __init__(self, num_envs, seed, energy, energy_weights, fixed_command, domain_randomization,
-                 obs_noise, backend, num_threads, meters=None):
+                 obs_noise, backend, num_threads, meters=None, model_options=None):
         self.energy_mode = check_energy_mode(energy)
         self.energy_weights = check_energy_weights(energy_weights, 12)
         if fixed_command is not None:
@@ -402,7 +450,8 @@ class _SaWTask:
         self.fixed_command = fixed_command
         self.domain_randomization = bool(domain_randomization)
         self.obs_noise = bool(obs_noise)
-        self.sim = Go2Sim(self.n, backend=backend, num_threads=num_threads, meters=meters)
+        self.sim = Go2Sim(self.n, backend=backend, num_threads=num_threads, meters=meters,
+                          model_options=model_options)
         if self.domain_randomization:
             self.sim.use_per_env_models()
         self.lay = self.sim.layout
@@ -420,14 +469,7 @@ class _SaWTask:
         self.episode_step = np.zeros(n, dtype=np.int64)
         self.ep_return = np.zeros(n)
         self.ep_energy = np.zeros(n)
-        self._noise_vec = np.concatenate([
-            np.full(3, OBS_NOISE["lin_vel"] * OBS_SCALES["lin_vel"]),
-            np.full(3, OBS_NOISE["ang_vel"] * OBS_SCALES["ang_vel"]),
-            np.full(3, OBS_NOISE["gravity"] * OBS_SCALES["gravity"]),
-            np.zeros(3),
-            np.full(12, OBS_NOISE["dof_pos"] * OBS_SCALES["dof_pos"]),
-            np.full(12, OBS_NOISE["dof_vel"] * OBS_SCALES["dof_vel"]),
-            np.zeros(12)])
+        self._noise_vec = obs_noise_vector()
         self._cmd_scale = np.asarray(OBS_SCALES["commands"])
         self._bq, self._bq_version = None, -1
 
@@ -591,6 +633,10 @@ class _SaWTask:
 
 
 # ------------------------------------------------------------------ batched env (the PPO contract)
+#: Go2VecEnv backends: the C ones (numpy in and out) and MuJoCo Warp (torch tensors on its device)
+VEC_BACKENDS = ("rollout", "loop", "warp")
+
+
 class Go2VecEnv:
     """N Go2 SaW envs stepped together, auto-reset (see the module docstring for the task).
 
@@ -601,13 +647,29 @@ class Go2VecEnv:
     ``reward_terms["torque"] = -0.0002 * dt * torque_sq``); attributes ``commands``,
     ``reward_weights``, ``reward_dt_scale`` (= dt, already applied to every term), ``action_clip``,
     ``max_episode_steps``, ``joint_names``; ``reset(seed=None)`` reseeds env i with seed + i.
+
+    ``backend="warp"`` (keyword) builds :class:`envs.go2_warp.Go2WarpVecEnv` instead (a subclass:
+    MuJoCo Warp on ``device`` "cuda" or "cpu", torch tensors in and out; see that module).
+    ``model_options``: :func:`load_model` options, e.g. :data:`GPU_MODEL_OPTIONS`.
     """
+
+    def __new__(cls, *args, **kwargs):
+        if cls is Go2VecEnv and kwargs.get("backend") == "warp":
+            from envs.go2_warp import Go2WarpVecEnv
+            cls = Go2WarpVecEnv
+        return super().__new__(cls)
 
     def __init__(self, num_envs: int = 1, seed: int | None = 0, energy: str = "abs_torque",
                  fixed_command=None, domain_randomization: bool = True, obs_noise: bool = True,
-                 energy_weights=None, backend: str = "rollout", num_threads: int | None = None):
+                 energy_weights=None, backend: str = "rollout", num_threads: int | None = None,
+                 model_options: dict | None = None, device: str | None = None):
+        if backend not in VEC_BACKENDS:
+            raise _err(f"unknown backend {backend!r}; valid choices: {', '.join(VEC_BACKENDS)}")
+        if device not in (None, "cpu"):
+            raise _err(f"the {backend} backend runs on the CPU (device None or 'cpu', got {device!r}); "
+                       "device='cuda' needs backend='warp'")
         self._task = _SaWTask(num_envs, seed, energy, energy_weights, fixed_command, domain_randomization,
-                              obs_noise, backend, num_threads)
+                              obs_noise, backend, num_threads, model_options=model_options)
         self.num_envs = self._task.n
         self.obs_dim = OBS_DIM
         self.act_dim = ACT_DIM
@@ -734,12 +796,13 @@ class Go2SaWEnv(gym.Env):
 
     def __init__(self, seed: int | None = 0, energy: str = "abs_torque", energy_weights=None,
                  fixed_command=None, domain_randomization: bool = True, obs_noise: bool = True,
-                 render_mode: str | None = None, render_size: tuple[int, int] = (240, 320)):
+                 render_mode: str | None = None, render_size: tuple[int, int] = (240, 320),
+                 model_options: dict | None = None):
         if render_mode not in (None, "rgb_array"):
             raise _err(f"unknown render_mode {render_mode!r}; valid choices: None, rgb_array")
         self.meter = EnergyMeter(12, energy, check_energy_weights(energy_weights, 12))
         self._task = _SaWTask(1, seed, energy, energy_weights, fixed_command, domain_randomization,
-                              obs_noise, "loop", None, meters=[self.meter])
+                              obs_noise, "loop", None, meters=[self.meter], model_options=model_options)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-ACTION_CLIP, ACTION_CLIP, (ACT_DIM,), np.float32)
         self.render_mode = render_mode

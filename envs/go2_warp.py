@@ -1,0 +1,553 @@
+"""MuJoCo Warp backend of the Go2 SaW task: ``Go2VecEnv(num_envs=N, backend="warp", device="cuda")``.
+
+    from envs.go2 import Go2VecEnv
+    venv = Go2VecEnv(num_envs=4096, seed=0, backend="warp", device="cuda")   # or device="cpu"
+    obs = venv.reset()                                    # torch (N, 48) float32 on the device
+    obs, reward, terminated, truncated, info = venv.step(actions)   # actions: (N, 12) tensor
+
+Same task, constants and API as the C backends of :mod:`envs.go2` (every constant is read from
+there; nothing is redefined here). What runs where:
+
+* **Warp (the device)**: the physics (``mujoco_warp.step``, 4 substeps per policy step), the PD
+  law (the compiled model's affine servos, as on the C backends: ``tau = clip(Kp (q* - q) - Kd qd,
+  +-limit)`` applied in every substep) and the per-substep energy accumulation (one small Warp
+  kernel after every substep: sum w|tau|, sum w|tau qd|, sum tau^2, foot touch > 1 N, base-floor
+  contact). On CUDA the 4 substeps and the accumulation are captured once in a CUDA graph.
+* **torch (the same device)**: observations, noise, commands and their resampling, the reward
+  terms, terminations, auto-resets, pushes and domain randomisation, batched over the N envs on
+  tensors that share memory with the Warp arrays (``warp.to_torch``); no per-env Python loop.
+  Domain randomisation writes the batched model fields ``geom_friction``, ``body_mass`` and
+  ``body_inertia`` (one row per world, no model copies) and recomputes the mass-dependent
+  constants with ``mujoco_warp.set_const``, as the C backends call ``mj_setConst``.
+
+**The difference from the C backends (the one place it is documented):** ``reset``, ``step``,
+``final_obs``, ``info`` values, ``amp_obs()``, ``base_pos()``, ``base_lin_vel()`` and
+``commands`` are **torch tensors on the env's device** (float32; booleans for the flags; int64
+episode lengths) instead of numpy arrays; ``step`` takes a tensor (or anything
+``torch.as_tensor`` accepts). The physics runs in float32 (MuJoCo Warp's precision) instead of
+float64. Random draws come from one ``torch.Generator`` on the device (seeded with ``seed``)
+instead of one numpy stream per env, so for the same seed the two backends draw different
+initial states, commands, pushes, noise and model parameters; ``sampler`` is the one object all
+draws go through (tests swap in one that replays the C backend's streams). ``get_state`` returns
+CPU numpy arrays (checkpoints are device-independent).
+
+Model: the GPU-friendly variant :data:`envs.go2.GPU_MODEL_OPTIONS` by default (feet and base
+contacts only, 10 Newton iterations, 20 line-search iterations, no IMU sensors) with
+:data:`envs.go2.WARP_NCONMAX` contacts and :data:`envs.go2.WARP_NJMAX` constraint rows per world;
+``model_options`` overrides it (``{}`` = go2.xml as written).
+
+Kernel cache: Warp's own, ``$WARP_CACHE_PATH`` if set, else ``~/.cache/warp/<warp version>``
+(see :func:`kernel_cache_dir`). The first step on a machine compiles MuJoCo Warp's kernels (about
+a minute on a CPU); later processes load them from the cache in about a second.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+import warp as wp
+
+wp.config.quiet = True
+wp.config.log_level = getattr(wp, "LOG_WARNING", 30)  # no "Module ... load" line per kernel
+
+import mujoco  # noqa: E402
+import mujoco_warp as mjw  # noqa: E402
+
+from mujoco_warp import SetConstGroup as _SetConstGroup  # noqa: E402
+
+from envs import go2  # noqa: E402
+from envs.energy import check_energy_mode, check_energy_weights  # noqa: E402
+
+#: batched (one row per world) model fields: the randomised ones and the constants derived from them
+DR_FIELDS = ("geom_friction", "body_mass", "body_inertia")
+DERIVED_FIELDS = ("body_invweight0", "dof_invweight0", "body_subtreemass", "actuator_acc0")
+
+
+def kernel_cache_dir() -> str:
+    """The directory Warp keeps its compiled kernels in (``$WARP_CACHE_PATH`` or Warp's default)."""
+    wp.init()
+    return str(wp.config.kernel_cache_dir)
+
+
+def default_device() -> str:
+    return "cuda" if wp.is_cuda_available() else "cpu"
+
+
+@wp.kernel
+def _accumulate(frc: wp.array2d(dtype=float), vel: wp.array2d(dtype=float), sens: wp.array2d(dtype=float),
+                w: wp.array(dtype=float), touch0: int, base_adr: int, contact_min: float, scale: float,
+                e_abs: wp.array(dtype=float), e_mech: wp.array(dtype=float), tau_sq: wp.array(dtype=float),
+                contact: wp.array2d(dtype=int), base: wp.array(dtype=int)):
+    """After one substep: add the substep's energies (x 1/DECIMATION: the mean over substeps), OR
+    the foot-contact and base-contact flags."""
+    i = wp.tid()
+    a = float(0.0)
+    mech = float(0.0)
+    sq = float(0.0)
+    for j in range(frc.shape[1]):
+        f = frc[i, j]
+        a += w[j] * wp.abs(f)
+        mech += w[j] * wp.abs(f * vel[i, j])
+        sq += f * f
+    e_abs[i] += a * scale
+    e_mech[i] += mech * scale
+    tau_sq[i] += sq * scale
+    for k in range(4):
+        if sens[i, touch0 + k] > contact_min:
+            contact[i, k] = 1
+    if sens[i, base_adr] > 0.5:
+        base[i] = 1
+
+
+# ------------------------------------------------------------------ math (torch, batched)
+def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
+    """(N, 4) unit quaternions (w, x, y, z) -> (N, 3, 3) rotation (body -> world)."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
+
+
+def roll_pitch(q: torch.Tensor):
+    w, x, y, z = q.unbind(-1)
+    roll = torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = torch.asin(torch.clamp(2 * (w * y - z * x), -1.0, 1.0))
+    return roll, pitch
+
+
+# ------------------------------------------------------------------ random draws
+class TorchSampler:
+    """Every random draw of the Warp backend, batched over the N envs from one torch.Generator.
+
+    Each method draws for all N envs and returns full-size tensors; the caller keeps the rows of
+    ``mask`` (so no host synchronisation is needed to find them)."""
+
+    def __init__(self, n: int, device: torch.device, seed: int | None, nbody: int):
+        self.n, self.device, self.nbody = n, device, nbody
+        self.gen = torch.Generator(device=device)
+        if seed is None:
+            self.gen.seed()
+        else:
+            self.gen.manual_seed(int(seed))
+
+    def _u(self, shape, lo, hi):
+        return torch.rand(shape, generator=self.gen, device=self.device) * (hi - lo) + lo
+
+    def command(self, mask):
+        n = self.n
+        zero = self._u((n,), 0.0, 1.0) < go2.ZERO_COMMAND_PROB
+        c = torch.stack([self._u((n,), *go2.COMMAND_RANGES[k]) for k in ("vx", "vy", "wz")], -1)
+        small = torch.hypot(c[:, 0], c[:, 1]) < go2.SMALL_COMMAND
+        c = torch.cat([torch.where(small[:, None], 0.0, c[:, :2]), c[:, 2:]], -1)
+        return torch.where(zero[:, None], 0.0, c)
+
+    def reset(self, mask, randomize: bool, command: bool) -> dict:
+        n, out = self.n, {}
+        if randomize:
+            out["friction"] = self._u((n,), *go2.FRICTION_RANGE)
+            out["mass_scale"] = self._u((n, self.nbody), *go2.LINK_MASS_SCALE)
+            out["base_mass_add"] = self._u((n,), *go2.BASE_MASS_ADD)
+        out["joint"] = self._u((n, 12), -go2.INIT_JOINT_NOISE, go2.INIT_JOINT_NOISE)
+        out["vel"] = self._u((n, 6), -go2.INIT_VEL_NOISE, go2.INIT_VEL_NOISE)
+        if command:
+            out["command"] = self.command(mask)
+        return out
+
+    def push(self, mask):
+        return self._u((self.n, 2), -go2.PUSH_VEL, go2.PUSH_VEL)
+
+    def obs_noise(self, mask):
+        return self._u((self.n, go2.OBS_DIM), -1.0, 1.0)
+
+    def get_state(self):
+        return self.gen.get_state()
+
+    def set_state(self, s):
+        self.gen.set_state(s)
+
+
+# ------------------------------------------------------------------ simulation core
+class WarpSim:
+    """N Go2 worlds of one MuJoCo Warp model (batched randomised fields), stepped one policy step
+    (DECIMATION substeps) at a time. ``qpos``/``qvel``/``ctrl`` are torch views of the Warp arrays."""
+
+    def __init__(self, num_envs: int, device: str, model_options: dict | None, batched_model: bool,
+                 energy_weights: np.ndarray, graph: bool | None = None):
+        self.n = int(num_envs)
+        opts = dict(go2.GPU_MODEL_OPTIONS) if model_options is None else dict(model_options)
+        self.model_options = opts
+        self.mjm = go2.load_model(pd=True, **opts)
+        self.layout = go2._layout(self.mjm)
+        self.wp_device = wp.get_device(device)
+        self.device = torch.device(wp.device_to_torch(self.wp_device))
+        m = self.mjm
+        self.nq, self.nv, self.nu, self.nbody = m.nq, m.nv, m.nu, m.nbody
+        d0 = mujoco.MjData(m)
+        d0.qpos[3] = 1.0
+        mujoco.mj_forward(m, d0)
+        batch = {f: self.n for f in DR_FIELDS + DERIVED_FIELDS} if batched_model else {}
+        with wp.ScopedDevice(self.wp_device):
+            self.m = mjw.put_model(m, batch_sizes=batch)
+            self.d = mjw.put_data(m, d0, nworld=self.n, nconmax=go2.WARP_NCONMAX, njmax=go2.WARP_NJMAX)
+            self._w = wp.array(np.asarray(energy_weights, np.float32), dtype=float)
+            self._e_abs = wp.zeros(self.n, dtype=float)
+            self._e_mech = wp.zeros(self.n, dtype=float)
+            self._tau_sq = wp.zeros(self.n, dtype=float)
+            self._contact = wp.zeros((self.n, 4), dtype=int)
+            self._base = wp.zeros(self.n, dtype=int)
+        t = wp.to_torch
+        self.qpos, self.qvel, self.ctrl = t(self.d.qpos), t(self.d.qvel), t(self.d.ctrl)
+        self.e_abs, self.e_mech, self.tau_sq = t(self._e_abs), t(self._e_mech), t(self._tau_sq)
+        self.contact, self.base_contact = t(self._contact), t(self._base)
+        if batched_model:
+            self.geom_friction = t(self.m.geom_friction)     # (N, ngeom, 3)
+            self.body_mass = t(self.m.body_mass)             # (N, nbody)
+            self.body_inertia = t(self.m.body_inertia)       # (N, nbody, 3)
+        self._graph = None
+        if (self.wp_device.is_cuda if graph is None else bool(graph)) and self.wp_device.is_cuda:
+            # CUDA graph of one policy step; the warm-up run loads every module before the capture
+            # (it steps the placeholder state, which reset() overwrites)
+            with wp.ScopedDevice(self.wp_device):
+                self._substeps()
+                with wp.ScopedCapture(self.wp_device) as cap:
+                    self._substeps()
+            self._graph = cap.graph
+        self.qpos.zero_()
+        self.qvel.zero_()
+        self.qpos[:, 3] = 1.0
+
+    # ---- stepping
+    def _substeps(self) -> None:
+        lay = self.layout
+        self.d.qacc_warmstart.zero_()   # as mujoco.rollout: every policy step starts cold
+        for a in (self._e_abs, self._e_mech, self._tau_sq, self._contact, self._base):
+            a.zero_()
+        for _ in range(go2.DECIMATION):
+            mjw.step(self.m, self.d)
+            wp.launch(_accumulate, dim=self.n,
+                      inputs=[self.d.actuator_force, self.d.actuator_velocity, self.d.sensordata, self._w,
+                              lay.s_touch.start, lay.s_base, go2.CONTACT_FORCE_MIN, 1.0 / go2.DECIMATION],
+                      outputs=[self._e_abs, self._e_mech, self._tau_sq, self._contact, self._base])
+
+    def _streams(self):
+        """(warp stream, torch stream) of the device, or (None, None) on the CPU."""
+        if not self.wp_device.is_cuda:
+            return None, None
+        return wp.get_stream(self.wp_device), wp.stream_from_torch(torch.cuda.current_stream(self.device))
+
+    def step(self, ctrl: torch.Tensor) -> None:
+        """One policy step with PD targets ``ctrl`` (N, 12, actuator order); results in the views."""
+        self.ctrl.copy_(ctrl)
+        ws, ts = self._streams()
+        if ws is not None:
+            ws.wait_stream(ts)          # Warp waits for torch's writes (GPU-side, no host sync)
+        with wp.ScopedDevice(self.wp_device):
+            if self._graph is not None:
+                wp.capture_launch(self._graph)
+            else:
+                self._substeps()
+        if ts is not None:
+            ts.wait_stream(ws)          # torch waits for Warp's results
+
+    def set_const(self) -> None:
+        """Recompute the mass-dependent model constants of every world (after randomisation)."""
+        ws, ts = self._streams()
+        if ws is not None:
+            ws.wait_stream(ts)
+        with wp.ScopedDevice(self.wp_device):
+            mjw.set_const(self.m, self.d, groups=_SetConstGroup.FIXED | _SetConstGroup.INERT0, restore=False)
+        if ts is not None:
+            ts.wait_stream(ws)
+
+    def close(self) -> None:
+        self._graph = None
+
+
+# ------------------------------------------------------------------ the batched env
+class Go2WarpVecEnv(go2.Go2VecEnv):
+    """The Go2 SaW task on MuJoCo Warp; build it as ``Go2VecEnv(..., backend="warp", device=...)``.
+
+    Same constructor and methods as :class:`envs.go2.Go2VecEnv`; ``num_threads`` is ignored;
+    ``device`` "cuda" (default when available) or "cpu" (Warp's CPU device); ``model_options``
+    (default :data:`envs.go2.GPU_MODEL_OPTIONS`); ``graph`` (CUDA graph of a policy step, default
+    on CUDA). Tensors in and out: see the module docstring."""
+
+    def __init__(self, num_envs: int = 1, seed: int | None = 0, energy: str = "abs_torque",
+                 fixed_command=None, domain_randomization: bool = True, obs_noise: bool = True,
+                 energy_weights=None, backend: str = "warp", num_threads: int | None = None,
+                 model_options: dict | None = None, device: str | None = None, graph: bool | None = None):
+        if backend != "warp":
+            raise go2._err(f"Go2WarpVecEnv is the warp backend, got backend={backend!r}")
+        self.energy = check_energy_mode(energy)
+        w = check_energy_weights(energy_weights, 12)
+        if fixed_command is not None:
+            fc = np.asarray(fixed_command, dtype=np.float64).reshape(-1)
+            if fc.shape != (3,) or not np.all(np.isfinite(fc)):
+                raise go2._err(f"fixed_command must be None or 3 finite numbers (vx, vy, wz), got {fixed_command!r}")
+        n = int(num_envs)
+        if n < 1:
+            raise go2._err(f"num_envs must be >= 1, got {num_envs!r}")
+        device = default_device() if device is None else str(device)
+        if device.split(":")[0] not in ("cuda", "cpu"):
+            raise go2._err(f"unknown device {device!r} for the warp backend; valid choices: cuda, cpu")
+        self.num_envs = n
+        self.domain_randomization = bool(domain_randomization)
+        self.obs_noise = bool(obs_noise)
+        self.sim = WarpSim(n, device, model_options, self.domain_randomization, w, graph=graph)
+        self.device = dev = self.sim.device
+        f32 = dict(dtype=torch.float32, device=dev)
+        self.fixed_command = None if fixed_command is None else torch.as_tensor(fc, **f32)
+        # contract attributes: the same constants as the C backends
+        self.obs_dim, self.act_dim, self.amp_obs_dim = go2.OBS_DIM, go2.ACT_DIM, go2.AMP_OBS_DIM
+        self.dt, self.sim_dt, self.decimation = go2.DT, go2.SIM_DT, go2.DECIMATION
+        self.kp, self.kd, self.action_scale, self.action_clip = go2.KP, go2.KD, go2.ACTION_SCALE, go2.ACTION_CLIP
+        self.default_dof_pos = go2.DEFAULT_DOF_POS.copy()
+        self.torque_limits = go2.TORQUE_LIMITS.copy()
+        self.obs_scales = dict(go2.OBS_SCALES)
+        self.reward_weights = dict(go2.REWARD_WEIGHTS)
+        self.reward_dt_scale = go2.DT
+        self.max_episode_steps = go2.MAX_EPISODE_STEPS
+        self.joint_names = go2.JOINT_NAMES
+        self.backend = "warp"
+        # task constants on the device
+        lay = self.sim.layout
+        self._qpos_adr = torch.as_tensor(lay.qpos_adr, device=dev)
+        self._dof_adr = torch.as_tensor(lay.dof_adr, device=dev)
+        self._q_to_act = torch.as_tensor(go2.QPOS_TO_ACT, device=dev)
+        self._default = torch.as_tensor(go2.DEFAULT_DOF_POS, **f32)
+        self._noise_vec = torch.as_tensor(go2.obs_noise_vector(), **f32)
+        self._cmd_scale = torch.as_tensor(go2.OBS_SCALES["commands"], **f32)
+        self._weights_dt = {k: v * go2.DT for k, v in go2.REWARD_WEIGHTS.items()}
+        self.h0 = go2._standing_height(self.sim.mjm, lay) + go2.INIT_CLEARANCE
+        mjm = self.sim.mjm
+        self._base_body = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_BODY, "base")
+        self._base_mass = torch.as_tensor(mjm.body_mass, **f32)
+        self._base_inertia = torch.as_tensor(mjm.body_inertia, **f32)
+        self._base_friction = torch.as_tensor(mjm.geom_friction, **f32)
+        # per-env task state
+        self.commands_t = torch.zeros(n, 3, **f32)
+        self.last_actions = torch.zeros(n, 12, **f32)
+        self.air_time = torch.zeros(n, 4, **f32)
+        self.last_contact = torch.zeros(n, 4, dtype=torch.bool, device=dev)
+        self.episode_step = torch.zeros(n, dtype=torch.int64, device=dev)
+        self.ep_return = torch.zeros(n, dtype=torch.float64, device=dev)
+        self.ep_energy = torch.zeros(n, dtype=torch.float64, device=dev)
+        self._all = torch.ones(n, dtype=torch.bool, device=dev)
+        # on CUDA the reset path runs every step (masked, no host sync); on the CPU only when needed
+        self._masked_resets = dev.type == "cuda"
+        self.sampler = TorchSampler(n, dev, seed, self.nbody)
+
+    @property
+    def nbody(self) -> int:
+        return self.sim.nbody
+
+    @property
+    def commands(self) -> torch.Tensor:
+        return self.commands_t
+
+    # ---- resets
+    def seed(self, seed) -> None:
+        self.sampler = TorchSampler(self.num_envs, self.device, seed, self.nbody)
+
+    def reset(self, seed: int | None = None) -> torch.Tensor:
+        """Reset every env (``seed`` reseeds the generator); returns (N, 48) float32 on the device."""
+        if seed is not None:
+            self.seed(seed)
+        self._reset(self._all)
+        return self._observe(self._all)
+
+    def _reset(self, mask: torch.Tensor) -> None:
+        s = self.sim
+        draws = self.sampler.reset(mask, self.domain_randomization, self.fixed_command is None)
+        m1 = mask[:, None]
+        if self.domain_randomization:
+            fr = self._base_friction.expand(self.num_envs, -1, -1).clone()
+            fr[:, :, 0] = draws["friction"][:, None]
+            s.geom_friction.copy_(torch.where(mask[:, None, None], fr, s.geom_friction))
+            scale = draws["mass_scale"].clone()
+            scale[:, 0] = 1.0
+            b = self._base_body
+            scale[:, b] = (self._base_mass[b] + draws["base_mass_add"]) / self._base_mass[b]
+            s.body_mass.copy_(torch.where(m1, self._base_mass * scale, s.body_mass))
+            s.body_inertia.copy_(torch.where(mask[:, None, None], self._base_inertia * scale[:, :, None], s.body_inertia))
+            s.set_const()
+        qpos = torch.zeros(self.num_envs, s.nq, dtype=torch.float32, device=self.device)
+        qpos[:, 2] = self.h0
+        qpos[:, 3] = 1.0
+        qpos[:, self._qpos_adr] = self._default + draws["joint"]
+        qvel = torch.zeros(self.num_envs, s.nv, dtype=torch.float32, device=self.device)
+        qvel[:, :6] = draws["vel"]
+        s.qpos.copy_(torch.where(m1, qpos, s.qpos))
+        s.qvel.copy_(torch.where(m1, qvel, s.qvel))
+        cmd = draws["command"] if self.fixed_command is None else self.fixed_command.expand(self.num_envs, 3)
+        self.commands_t.copy_(torch.where(m1, cmd, self.commands_t))
+        self.last_actions.masked_fill_(m1, 0.0)
+        self.air_time.masked_fill_(m1, 0.0)
+        self.last_contact.masked_fill_(m1, False)
+        self.episode_step.masked_fill_(mask, 0)
+        self.ep_return.masked_fill_(mask, 0.0)
+        self.ep_energy.masked_fill_(mask, 0.0)
+
+    # ---- observations
+    def _base_quantities(self):
+        s = self.sim
+        rot = quat_to_mat(s.qpos[:, 3:7])
+        lin_b = torch.einsum("nji,nj->ni", rot, s.qvel[:, 0:3])
+        return rot, lin_b, s.qvel[:, 3:6], -rot[:, 2, :]
+
+    def _observe(self, mask: torch.Tensor) -> torch.Tensor:
+        """Observations (N, 48) of every env; noise drawn for the envs of ``mask``."""
+        s, sc = self.sim, go2.OBS_SCALES
+        _, lin_b, ang_b, grav_b = self._base_quantities()
+        obs = torch.cat([lin_b * sc["lin_vel"], ang_b * sc["ang_vel"], grav_b * sc["gravity"],
+                         self.commands_t * self._cmd_scale, (s.qpos[:, self._qpos_adr] - self._default) * sc["dof_pos"],
+                         s.qvel[:, self._dof_adr] * sc["dof_vel"], self.last_actions * sc["actions"]], -1)
+        if self.obs_noise:
+            obs = obs + self.sampler.obs_noise(mask) * self._noise_vec
+        return obs
+
+    def amp_obs(self) -> torch.Tensor:
+        """(N, 24) joint positions + velocities (qpos order) of the current states."""
+        return torch.cat([self.sim.qpos[:, self._qpos_adr], self.sim.qvel[:, self._dof_adr]], -1)
+
+    def base_pos(self) -> torch.Tensor:
+        return self.sim.qpos[:, 0:3].clone()
+
+    def base_lin_vel(self) -> torch.Tensor:
+        """World-frame base linear velocity (N, 3)."""
+        return self.sim.qvel[:, 0:3].clone()
+
+    # ---- the step
+    def step(self, actions):
+        n, s, W = self.num_envs, self.sim, self._weights_dt
+        a = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(n, go2.ACT_DIM)
+        a = torch.nan_to_num(a, nan=0.0).clamp(-go2.ACTION_CLIP, go2.ACTION_CLIP)
+        targets = self._default + go2.ACTION_SCALE * a
+        s.step(targets[:, self._q_to_act])
+        self.last_actions.copy_(a)
+        self.episode_step += 1
+
+        e_abs, e_mech, tau_sq = s.e_abs.clone(), s.e_mech.clone(), s.tau_sq.clone()
+        _, lin_b, ang_b, _ = self._base_quantities()
+        roll, pitch = roll_pitch(s.qpos[:, 3:7])
+        height = s.qpos[:, 2]
+
+        contact = s.contact.bool()
+        contact_filt = contact | self.last_contact
+        self.last_contact = contact
+        first_contact = (self.air_time > 0.0) & contact_filt
+        self.air_time += go2.DT
+        cmd = self.commands_t
+        moving = torch.hypot(cmd[:, 0], cmd[:, 1]) > go2.AIR_TIME_COMMAND_MIN
+        air = ((self.air_time - go2.AIR_TIME_THRESHOLD) * first_contact).sum(-1) * moving
+        self.air_time *= ~contact_filt
+
+        sig = go2.TRACKING_SIGMA
+        terms = {
+            "lin_vel_xy": torch.exp(-((cmd[:, :2] - lin_b[:, :2]) ** 2).sum(-1) / sig),
+            "ang_vel_yaw": torch.exp(-((cmd[:, 2] - ang_b[:, 2]) ** 2) / sig),
+            "feet_air_time": air,
+            "lin_vel_z": lin_b[:, 2] ** 2,
+            "ang_vel_xy": (ang_b[:, :2] ** 2).sum(-1),
+            "orientation": roll ** 2 + pitch ** 2,
+            "torque": tau_sq,
+        }
+        terms = {k: v * W[k] for k, v in terms.items()}
+        reward = sum(terms[k] for k in go2.TASK_REWARD_TERMS)
+
+        base_contact = s.base_contact.bool()
+        terminated = base_contact | (roll.abs() > go2.MAX_ROLL) | (pitch.abs() > go2.MAX_PITCH) | \
+            (height < go2.MIN_BASE_HEIGHT)
+        truncated = (self.episode_step >= go2.MAX_EPISODE_STEPS) & ~terminated
+        energy = e_abs if self.energy == "abs_torque" else e_mech
+        self.ep_return += reward
+        self.ep_energy += energy
+        amp = self.amp_obs()
+
+        alive = ~(terminated | truncated)
+        if self.fixed_command is None:
+            res = alive & (self.episode_step % go2.COMMAND_RESAMPLE_STEPS == 0)
+            self.commands_t.copy_(torch.where(res[:, None], self.sampler.command(res), self.commands_t))
+        if self.domain_randomization:
+            push = alive & (self.episode_step % go2.PUSH_STEPS == 0)
+            s.qvel[:, 0:2] = torch.where(push[:, None], self.sampler.push(push), s.qvel[:, 0:2])
+
+        obs = self._observe(self._all)
+        done = terminated | truncated
+        info = {"reward_terms": terms, "energy": energy, "energy_abs_torque": e_abs, "energy_mech_power": e_mech,
+                "amp_obs": amp, "command": self.commands_t.clone(), "torque_sq": tau_sq,
+                "base_contact": base_contact, "_episode": done,
+                "episode": {"r": torch.where(done, self.ep_return, 0.0), "l": torch.where(done, self.episode_step, 0),
+                            "e": torch.where(done, self.ep_energy, 0.0)}}
+        info["final_obs"] = torch.where(done[:, None], obs, 0.0)
+        if self._masked_resets or bool(done.any()):
+            self._reset(done)
+            obs = torch.where(done[:, None], self._observe(done), obs)
+        return obs, reward, terminated, truncated, info
+
+    # ---- commands, clocks
+    def set_command(self, cmd) -> None:
+        """As :meth:`envs.go2.Go2VecEnv.set_command` (N, 3) or (3,)."""
+        c = torch.as_tensor(np.asarray(cmd, dtype=np.float32) if not torch.is_tensor(cmd) else cmd,
+                            dtype=torch.float32, device=self.device).broadcast_to(self.num_envs, 3)
+        self.commands_t.copy_(c)
+        if self.fixed_command is not None:
+            self.fixed_command = None if not bool((c == c[0]).all()) else c[0].clone()
+
+    def restart_episode_clock(self) -> None:
+        self.episode_step.zero_()
+
+    # ---- explicit state (tests, checkpoints)
+    def set_env_state(self, qpos=None, qvel=None, mask=None) -> None:
+        """Overwrite the physics state (rows of ``mask``, all if None) with (N, 19) / (N, 18) values."""
+        m = self._all if mask is None else torch.as_tensor(mask, device=self.device)
+        for name, x in (("qpos", qpos), ("qvel", qvel)):
+            if x is not None:
+                dst = getattr(self.sim, name)
+                dst.copy_(torch.where(m[:, None], torch.as_tensor(x, dtype=torch.float32, device=self.device), dst))
+
+    def set_model_params(self, friction=None, body_mass=None, body_inertia=None) -> None:
+        """Set the randomised model fields of every world: geom friction (N, ngeom, 3), body mass
+        (N, nbody), body inertia (N, nbody, 3); then recompute the derived constants."""
+        if not self.domain_randomization:
+            raise go2._err("set_model_params needs domain_randomization=True (batched model fields)")
+        s = self.sim
+        for dst, x in ((s.geom_friction, friction), (s.body_mass, body_mass), (s.body_inertia, body_inertia)):
+            if x is not None:
+                dst.copy_(torch.as_tensor(np.asarray(x), dtype=torch.float32, device=self.device))
+        s.set_const()
+
+    _TASK_TENSORS = ("commands_t", "last_actions", "air_time", "last_contact", "episode_step", "ep_return",
+                     "ep_energy")
+
+    def get_state(self) -> dict:
+        """Everything needed to continue exactly (CPU numpy arrays; the generator state)."""
+        s = self.sim
+        st = {"backend": "warp", "qpos": s.qpos.cpu().numpy(), "qvel": s.qvel.cpu().numpy(),
+              "rng": self.sampler.get_state().cpu(),
+              "fixed_command": None if self.fixed_command is None else self.fixed_command.cpu().numpy()}
+        st.update({k: getattr(self, k).cpu().numpy() for k in self._TASK_TENSORS})
+        if self.domain_randomization:
+            st["models"] = (s.geom_friction.cpu().numpy(), s.body_mass.cpu().numpy(), s.body_inertia.cpu().numpy())
+        return st
+
+    def set_state(self, st: dict) -> None:
+        if st.get("backend") != "warp":
+            raise go2._err("this state is not from the warp backend (backends keep different states)")
+        if st["qpos"].shape[0] != self.num_envs:
+            raise go2._err(f"saved state holds {st['qpos'].shape[0]} envs, this env has {self.num_envs}")
+        for k in self._TASK_TENSORS:
+            getattr(self, k).copy_(torch.as_tensor(st[k], device=self.device))
+        self.fixed_command = None if st["fixed_command"] is None else \
+            torch.as_tensor(st["fixed_command"], dtype=torch.float32, device=self.device)
+        self.sampler.set_state(st["rng"])
+        if "models" in st:
+            self.set_model_params(*st["models"])
+        self.set_env_state(st["qpos"], st["qvel"])
+
+    def close(self) -> None:
+        self.sim.close()
