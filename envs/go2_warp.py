@@ -527,12 +527,14 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
     def get_state(self) -> dict:
         """Everything needed to continue exactly (CPU numpy arrays; the generator state)."""
         s = self.sim
-        st = {"backend": "warp", "qpos": s.qpos.cpu().numpy(), "qvel": s.qvel.cpu().numpy(),
-              "rng": self.sampler.get_state().cpu(),
-              "fixed_command": None if self.fixed_command is None else self.fixed_command.cpu().numpy()}
-        st.update({k: getattr(self, k).cpu().numpy() for k in self._TASK_TENSORS})
+
+        def host(x):  # a copy (on the CPU device .cpu().numpy() would share the live memory)
+            return x.detach().cpu().numpy().copy()
+        st = {"backend": "warp", "qpos": host(s.qpos), "qvel": host(s.qvel), "rng": self.sampler.get_state().cpu(),
+              "fixed_command": None if self.fixed_command is None else host(self.fixed_command)}
+        st.update({k: host(getattr(self, k)) for k in self._TASK_TENSORS})
         if self.domain_randomization:
-            st["models"] = (s.geom_friction.cpu().numpy(), s.body_mass.cpu().numpy(), s.body_inertia.cpu().numpy())
+            st["models"] = (host(s.geom_friction), host(s.body_mass), host(s.body_inertia))
         return st
 
     def set_state(self, st: dict) -> None:

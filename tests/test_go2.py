@@ -503,3 +503,215 @@ def test_vec_env_state_round_trip_continues_exactly():
         np.testing.assert_array_equal(ia["energy"], ib["energy"])
     with pytest.raises(ValueError, match="saved state holds 2 envs"):
         go2.Go2VecEnv(num_envs=3, seed=0).set_state(st)
+
+
+# ------------------------------------------------------------------ GPU-friendly model variant (C backends)
+def test_gpu_model_variant_stands_and_replays_the_demos():
+    """GPU_MODEL_OPTIONS (feet + base contacts, 10/20 solver iterations) keeps the checked behaviour."""
+    import make_go2_demos as gen
+    opts = go2.GPU_MODEL_OPTIONS
+    m = go2.load_model(**opts)
+    colliding = [m.geom(g).name for g in range(m.ngeom) if m.geom_contype[g] or m.geom_conaffinity[g]]
+    assert sorted(colliding) == sorted(("floor",) + go2.FOOT_NAMES + go2.BASE_GEOMS)
+    assert (m.opt.iterations, m.opt.ls_iterations) == (10, 20)
+    env = _env(seed=0, fixed_command=(0.0, 0.0, 0.0), model_options=opts)
+    env.reset()
+    heights = []
+    for _ in range(int(5.0 / go2.DT)):
+        _, _, term, trunc, _ = env.step(np.zeros(12))
+        assert not term and not trunc
+        heights.append(env.sim.qpos[0, 2])
+    heights = np.array(heights)
+    assert 0.20 < heights[50:].min() and heights[50:].max() < 0.36 and np.ptp(heights[-50:]) < 0.005
+    walk = _env(seed=1, fixed_command=(0.5, 0.0, 0.0), model_options=opts)
+    frames, vel, fell, _, _ = gen.replay((0.5, 0.0, 0.0), seconds=4.0, seed=1, env=walk)
+    settled = int(gen.RAMP / go2.DT) + 25
+    assert not fell and len(frames) == 200 and 0.4 < vel[settled:, 0].mean() < 0.6
+
+
+# ------------------------------------------------------------------ MuJoCo Warp backend (Warp's cpu device)
+@pytest.fixture(scope="module")
+def warp_backend():
+    """envs.go2_warp with its kernels compiled (once per process; Warp's kernel cache keeps them
+    between processes). Skips, with one line saying why, where Warp cannot compile them."""
+    try:
+        import torch
+        from envs import go2_warp
+        v = go2.Go2VecEnv(num_envs=1, seed=0, backend="warp", device="cpu")  # DR + noise: every kernel
+        v.reset()
+        v.step(torch.zeros(1, 12))
+    except Exception as e:  # noqa: BLE001 (any failure to import, build or compile means: no Warp here)
+        pytest.skip(f"MuJoCo Warp cannot run on this machine: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+    return go2_warp
+
+
+class _ReplayCStreams:
+    """A Warp-backend sampler that draws from the C backend's per-env numpy streams (env i:
+    seed + i) in the C backend's order, so both backends see the same initial states, commands,
+    pushes, noise and randomised model parameters. Python loops: test use only."""
+
+    def __init__(self, seed, n, nbody):
+        self.rngs = [np.random.default_rng(seed + i) for i in range(n)]
+        self.n, self.nbody = n, nbody
+
+    def _cmd(self, r):  # the C backend's _sample_command
+        if r.random() < go2.ZERO_COMMAND_PROB:
+            return np.zeros(3)
+        c = np.array([r.uniform(*go2.COMMAND_RANGES[k]) for k in ("vx", "vy", "wz")])
+        if np.hypot(c[0], c[1]) < go2.SMALL_COMMAND:
+            c[:2] = 0.0
+        return c
+
+    def _each(self, mask, width, draw):
+        import torch
+        out = np.zeros((self.n, width))
+        for i in np.flatnonzero(mask.cpu().numpy()):
+            out[i] = draw(self.rngs[i])
+        return torch.as_tensor(out, dtype=torch.float32)
+
+    def command(self, mask):
+        return self._each(mask, 3, self._cmd)
+
+    def push(self, mask):
+        return self._each(mask, 2, lambda r: r.uniform(-go2.PUSH_VEL, go2.PUSH_VEL, 2))
+
+    def obs_noise(self, mask):
+        return self._each(mask, go2.OBS_DIM, lambda r: r.uniform(-1.0, 1.0, go2.OBS_DIM))
+
+    def reset(self, mask, randomize, command):
+        import torch
+        nb = self.nbody
+        def draw(r):  # the C backend's reset_env order: randomise, initial state, command
+            x = [r.uniform(*go2.FRICTION_RANGE), *r.uniform(*go2.LINK_MASS_SCALE, size=nb),
+                 r.uniform(*go2.BASE_MASS_ADD)] if randomize else [0.0] * (nb + 2)
+            x += [*r.uniform(-go2.INIT_JOINT_NOISE, go2.INIT_JOINT_NOISE, 12),
+                  *r.uniform(-go2.INIT_VEL_NOISE, go2.INIT_VEL_NOISE, 6)]
+            return x + list(self._cmd(r) if command else np.zeros(3))
+        x = self._each(mask, nb + 23, draw)
+        return {"friction": x[:, 0], "mass_scale": x[:, 1:nb + 1], "base_mass_add": x[:, nb + 1],
+                "joint": x[:, nb + 2:nb + 14], "vel": x[:, nb + 14:nb + 20], "command": x[:, nb + 20:]}
+
+
+def test_warp_matches_rollout_backend(warp_backend):
+    """N = 4, 50 policy steps with domain randomisation, observation noise, a truncation reset, a
+    push, a command resample and an explicitly set model parameter, from the same draws.
+
+    Tolerances (float32): MuJoCo Warp integrates in float32 (eps 6e-8) with solver tolerance 1e-6,
+    the C backend in float64 with 1e-8; over 200 substeps of contact dynamics the state differs by
+    ~1e-5 (qpos 1.7e-5, observed). Bounds are ~5x the observed maxima: observations 1e-4 (O(1)
+    entries), reward and each reward term 5e-6 (terms are O(0.03) after x dt), energies 1e-4
+    relative, AMP frames 2e-3 (joint velocities up to ~20 rad/s: 1e-4 relative); the discrete
+    outcomes (terminated, truncated, _episode, episode length) exactly."""
+    import torch
+    n, seed = 4, 3
+    c = go2.Go2VecEnv(num_envs=n, seed=seed, backend="rollout", num_threads=1, model_options=go2.GPU_MODEL_OPTIONS)
+    w = go2.Go2VecEnv(num_envs=n, seed=seed, backend="warp", device="cpu")
+    assert isinstance(w, warp_backend.Go2WarpVecEnv) and isinstance(w, go2.Go2VecEnv)
+    assert w.sim.model_options == go2.GPU_MODEL_OPTIONS
+    w.sampler = _ReplayCStreams(seed, n, w.nbody)
+    oc, ow = c.reset(), w.reset()
+    assert torch.is_tensor(ow) and ow.dtype == torch.float32
+    np.testing.assert_allclose(ow.numpy(), oc, atol=1e-6)
+    sim = c._task.sim
+    np.testing.assert_allclose(w.sim.body_mass.numpy(), [sim.model(i).body_mass for i in range(n)], rtol=1e-6)
+    np.testing.assert_allclose(w.sim.geom_friction.numpy(), [sim.model(i).geom_friction for i in range(n)], rtol=1e-6)
+    for steps in (c._task.episode_step, w.episode_step):  # env 0 truncates, 1 is pushed, 2 resamples
+        steps[0], steps[1], steps[2] = go2.MAX_EPISODE_STEPS - 20, go2.PUSH_STEPS - 10, go2.COMMAND_RESAMPLE_STEPS - 5
+    rng = np.random.default_rng(0)
+    ends = 0
+    for t in range(50):
+        if t == 25:  # a model parameter set explicitly on both: env 3's friction
+            sim.model(3).geom_friction[:, 0] = 0.55
+            sim.set_const(3)
+            fr = w.sim.geom_friction.clone()
+            fr[3, :, 0] = 0.55
+            w.set_model_params(friction=fr)
+        a = rng.normal(0.0, 0.5, (n, 12))
+        oc, rc, tec, trc, ic = c.step(a)
+        ow, rw, tew, trw, iw = w.step(torch.as_tensor(a, dtype=torch.float32))
+        np.testing.assert_allclose(ow.numpy(), oc, atol=1e-4)
+        np.testing.assert_allclose(iw["final_obs"].numpy(), ic["final_obs"], atol=1e-4)
+        np.testing.assert_allclose(rw.numpy(), rc, atol=5e-6)
+        for k, v in ic["reward_terms"].items():
+            np.testing.assert_allclose(iw["reward_terms"][k].numpy(), v, atol=5e-6, err_msg=k)
+        for k in ("energy", "energy_abs_torque", "energy_mech_power", "torque_sq"):
+            np.testing.assert_allclose(iw[k].numpy(), ic[k], rtol=1e-4, err_msg=k)
+        np.testing.assert_allclose(iw["amp_obs"].numpy(), ic["amp_obs"], atol=2e-3)
+        np.testing.assert_array_equal(tew.numpy(), tec)
+        np.testing.assert_array_equal(trw.numpy(), trc)
+        np.testing.assert_array_equal(iw["_episode"].numpy(), ic["_episode"])
+        np.testing.assert_array_equal(iw["episode"]["l"].numpy(), ic["episode"]["l"])
+        np.testing.assert_allclose(iw["episode"]["e"].numpy(), ic["episode"]["e"], rtol=1e-4)
+        np.testing.assert_allclose(iw["command"].numpy(), ic["command"], atol=1e-6)
+        ends += int(ic["_episode"].sum())
+        if t == 10:  # the push set env 1's base velocity (the same draw on both)
+            np.testing.assert_allclose(w.base_lin_vel().numpy(), c.base_lin_vel(), atol=1e-4)
+    assert ends >= 1 and tec.dtype == bool
+    c.close()
+
+
+def test_warp_standing_and_demo_replay(warp_backend):
+    """On the Warp backend: env 0 stands 5 s on zero actions; env 1 replays the 0.5 m/s trot of the
+    demonstration generator (make_go2_demos) and reaches its speed without falling."""
+    import torch
+    import make_go2_demos as gen
+    w = go2.Go2VecEnv(num_envs=2, seed=1, backend="warp", device="cpu", domain_randomization=False, obs_noise=False)
+    w.reset()
+    cmd = np.array([0.5, 0.0, 0.0])
+    w.set_command(np.array([[0.0, 0.0, 0.0], cmd]))
+    corr, heights, vels = np.zeros(3), [], []
+    q = w.amp_obs()[1, :12].double().numpy()
+    for i in range(int(5.0 / go2.DT)):
+        t = i * go2.DT
+        q_ref = gen.joint_targets(gen.foot_targets(t, cmd + corr, min(1.0, t / gen.RAMP)))
+        act = np.zeros((2, 12))
+        act[1] = (q_ref + gen.K_FB * (q_ref - q) - go2.DEFAULT_DOF_POS) / go2.ACTION_SCALE
+        _, _, term, trunc, info = w.step(torch.as_tensor(act, dtype=torch.float32))
+        assert not term.any() and not trunc.any()
+        q = info["amp_obs"][1, :12].double().numpy()
+        rot = warp_backend.quat_to_mat(w.sim.qpos[:, 3:7])[1].double().numpy()
+        v = np.array([*(rot.T @ w.sim.qvel[1, :3].double().numpy())[:2], float(w.sim.qvel[1, 5])])
+        corr = np.clip(corr + gen.K_SPEED * (cmd - v) * go2.DT, -1.0, 1.0)
+        heights.append(float(w.sim.qpos[0, 2]))
+        vels.append(v)
+    heights, vels = np.array(heights), np.array(vels)
+    assert 0.20 < heights[50:].min() and heights[50:].max() < 0.36 and np.ptp(heights[-50:]) < 0.005
+    roll, pitch = warp_backend.roll_pitch(w.sim.qpos[:1, 3:7])
+    assert abs(float(roll)) < 0.05 and abs(float(pitch)) < 0.05
+    settled = int(gen.RAMP / go2.DT) + 25
+    assert 0.4 < vels[settled:, 0].mean() < 0.6
+    assert abs(vels[settled:, 1].mean()) < 0.1 and abs(vels[settled:, 2].mean()) < 0.1
+
+
+def test_warp_contract_and_state_round_trip(warp_backend):
+    import torch
+    w = go2.Go2VecEnv(num_envs=2, seed=0, backend="warp", device="cpu", fixed_command=(0.5, 0.0, 0.0))
+    obs = w.reset()
+    assert obs.shape == (2, 48) and obs.device.type == "cpu" and w.device.type == "cpu"
+    assert (w.num_envs, w.obs_dim, w.act_dim, w.dt, w.kp, w.kd) == (2, 48, 12, go2.DT, go2.KP, go2.KD)
+    np.testing.assert_array_equal(w.default_dof_pos, go2.DEFAULT_DOF_POS)
+    obs, rew, te, tr, info = w.step(torch.zeros(2, 12))
+    assert rew.shape == (2,) and te.dtype == torch.bool and tr.dtype == torch.bool
+    assert set(info["reward_terms"]) == set(go2.REWARD_WEIGHTS)
+    torch.testing.assert_close(rew, sum(v for k, v in info["reward_terms"].items() if k != "torque"))
+    assert info["amp_obs"].shape == (2, 24) and info["final_obs"].shape == (2, 48)
+    assert set(info["episode"]) >= {"r", "l", "e"} and info["_episode"].dtype == torch.bool
+    np.testing.assert_allclose(obs[:, 9:12].numpy(), [[1.0, 0.0, 0.0]] * 2)
+    w.set_command([0.0, 0.0, 0.0])
+    obs, *_ = w.step(np.zeros((2, 12)))  # numpy actions are accepted too
+    assert torch.all(obs[:, 9:12] == 0)
+    rng = np.random.default_rng(3)
+    acts = torch.as_tensor(rng.normal(0, 0.5, (10, 2, 12)), dtype=torch.float32)
+    st = w.get_state()
+    first = [w.step(a) for a in acts]
+    w2 = go2.Go2VecEnv(num_envs=2, seed=99, backend="warp", device="cpu")
+    w2.reset()
+    w2.set_state(st)
+    for a, (o, r, *_rest) in zip(acts, first):
+        o2, r2, *_ = w2.step(a)
+        torch.testing.assert_close(o2, o, rtol=0, atol=0)
+        torch.testing.assert_close(r2, r, rtol=0, atol=0)
+    with pytest.raises(envs.EnvError, match="valid choices: cuda, cpu"):
+        go2.Go2VecEnv(num_envs=1, backend="warp", device="tpu")
+    with pytest.raises(envs.EnvError, match="needs backend='warp'"):
+        go2.Go2VecEnv(num_envs=1, device="cuda")
