@@ -192,6 +192,9 @@ class WarpSim:
         batch = {f: self.n for f in DR_FIELDS + DERIVED_FIELDS} if batched_model else {}
         with wp.ScopedDevice(self.wp_device):
             self.m = mjw.put_model(m, batch_sizes=batch)
+            # hitting the solver's iteration limit is silent in C MuJoCo too; keep the buffer warnings
+            if hasattr(mjw, "OverflowType"):
+                self.m.opt.warn_overflow &= ~int(mjw.OverflowType.ITERATIONS)
             self.d = mjw.put_data(m, d0, nworld=self.n, nconmax=go2.WARP_NCONMAX, njmax=go2.WARP_NJMAX)
             self._w = wp.array(np.asarray(energy_weights, np.float32), dtype=float)
             self._e_abs = wp.zeros(self.n, dtype=float)
