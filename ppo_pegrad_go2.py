@@ -59,6 +59,7 @@ SCRIPT = "ppo_pegrad_go2"
 ENV_ID = "go2-saw"
 METHODS = ("pegrad", "lambda", "penalty", "pegrad-chain")
 ENERGY_MODES = ("abs_torque", "mech_power")
+ENV_BACKENDS = ("rollout", "loop", "warp")
 PAPER_TORQUE_WEIGHT = 0.0002  # the paper's torque-penalty weight (Appendix table)
 
 
@@ -72,7 +73,11 @@ class Args:
     torch_deterministic: bool = True
     """set `torch.backends.cudnn.deterministic` (CleanRL; CPU runs are deterministic anyway)"""
     cuda: bool = True
-    """use CUDA for the networks when it is available (the simulator runs on the CPU)"""
+    """use CUDA for the networks when it is available (the C simulator backends run on the CPU)"""
+    device: Optional[str] = None
+    """torch device of the networks and of the warp simulator backend (cuda, cpu; default: cuda if available and --cuda)"""
+    env_backend: str = "rollout"
+    """simulator backend: rollout | loop (C MuJoCo on the CPU, numpy) | warp (MuJoCo Warp on --device; the rollout stays on the device)"""
     run_dir: Optional[str] = None
     """run directory (default runs/{env}__{exp_name}__{seed}__{int(time)})"""
     resume: Optional[str] = None
@@ -450,6 +455,10 @@ def validate(args: Args) -> None:
         bad(f"unknown --method {args.method!r}; valid choices: {', '.join(METHODS)}")
     if args.energy not in ENERGY_MODES:
         bad(f"unknown --energy {args.energy!r}; valid choices: {', '.join(ENERGY_MODES)}")
+    if args.env_backend not in ENV_BACKENDS:
+        bad(f"unknown --env-backend {args.env_backend!r}; valid choices: {', '.join(ENV_BACKENDS)}")
+    if args.device is not None and args.device.split(":")[0] not in ("cuda", "cpu"):
+        bad(f"unknown --device {args.device!r}; valid choices: cuda, cpu")
     if not (args.lam >= 0 and math.isfinite(args.lam)):
         bad(f"--lam must be a finite number >= 0, got {args.lam}")
     if not (args.torque_penalty >= 0 and math.isfinite(args.torque_penalty)):
@@ -769,7 +778,8 @@ def torque_term(info, venv) -> np.ndarray:
     """-||tau||^2 (times the env's dt reward scaling) at weight 1: the env reports the torque
     term at its own weight (``reward_weights["torque"]``, the paper's -0.0002)."""
     w = abs(float(venv.reward_weights["torque"]))
-    return np.asarray(info["reward_terms"]["torque"], dtype=np.float64) / w
+    x = info["reward_terms"]["torque"]
+    return (x.double() if torch.is_tensor(x) else np.asarray(x, dtype=np.float64)) / w  # warp: on its device
 
 
 def main(args: Args) -> str:
@@ -791,12 +801,14 @@ def main(args: Args) -> str:
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = torch.device(args.device if args.device else ("cuda" if torch.cuda.is_available() and args.cuda else "cpu"))
 
     # ---- env, demonstrations, networks ----
+    on_device = args.env_backend == "warp"  # tensors in and out on `device`: no host copies per step
     venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, fixed_command=None,
                      domain_randomization=args.domain_randomization, obs_noise=args.obs_noise,
-                     num_threads=args.env_threads)
+                     backend=args.env_backend,
+                     **({"device": str(device)} if on_device else {"num_threads": args.env_threads}))
     # the style reward is scaled like every env reward term (the env multiplies them by dt)
     reward_dt = float(getattr(venv, "reward_dt_scale", 1.0))
     demos = load_demos(args.demo_path)
@@ -826,8 +838,12 @@ def main(args: Args) -> str:
     num_iterations = args.total_timesteps // batch_size
     global_step, iteration, last_eval_step, best_return = 0, 0, 0, -float("inf")
 
+    def dev(x, dtype=torch.float32):
+        """An env output as a tensor on `device` (a no-op for the warp backend's tensors)."""
+        return torch.as_tensor(x, dtype=dtype, device=device)
+
     next_obs = venv.reset()
-    amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
+    amp_prev = dev(venv.amp_obs())
     if resume_ckpt is not None:
         c = resume_ckpt
         actor.load_state_dict(c["actor"]); critics.load_state_dict(c["critics"]); disc.load_state_dict(c["disc"])
@@ -837,7 +853,7 @@ def main(args: Args) -> str:
         lr = c["lr"]
         global_step, iteration, last_eval_step, best_return = c["global_step"], c["iteration"], c["last_eval_step"], c["best_return"]
         restore_env(venv, c["env_state"])
-        next_obs, amp_prev = c["next_obs"], c["amp_prev"]
+        next_obs, amp_prev = c["next_obs"], dev(c["amp_prev"])
         demo_rng.bit_generator.state = c["demo_rng"]
         shuffle_rng.bit_generator.state = c["shuffle_rng"]
         random.setstate(c["py_rng"]); np.random.set_state(c["np_rng"]); torch.set_rng_state(c["torch_rng"])
@@ -906,13 +922,13 @@ def main(args: Args) -> str:
         for opt in (actor_opt, critic_opt):
             for g in opt.param_groups:
                 g["lr"] = lr
-        ep_r, ep_l, ep_e = [], [], []
+        ep_n, ep_r, ep_l, ep_e, ep_epl = (torch.zeros((), dtype=torch.float64, device=device) for _ in range(5))
 
         # ---------------- rollout ----------------
         t_roll = time.time()
         for step in range(T):
             global_step += N
-            raw = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+            raw = dev(next_obs)
             if args.norm_obs:
                 obs_rms.update(raw)
             o = obs_rms(raw) if args.norm_obs else raw
@@ -922,28 +938,28 @@ def main(args: Args) -> str:
                 logp_buf[step] = d.log_prob(a).sum(-1)
                 val_buf[step] = critics(o)
             obs_buf[step], act_buf[step] = o, a
-            next_obs, rew, term, trunc, info = venv.step(a.cpu().numpy())
-            amp_s_buf[step] = torch.as_tensor(amp_prev, device=device)
-            amp_s2_buf[step] = torch.as_tensor(np.asarray(info["amp_obs"], dtype=np.float32), device=device)
-            amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
-            task_buf[step] = torch.as_tensor(rew, dtype=torch.float32, device=device)
-            energy_buf[step] = torch.as_tensor(info["energy"], dtype=torch.float32, device=device)
+            next_obs, rew, term, trunc, info = venv.step(a if on_device else a.cpu().numpy())
+            amp_s_buf[step] = amp_prev
+            amp_s2_buf[step] = dev(info["amp_obs"])
+            amp_prev = dev(venv.amp_obs())
+            task_buf[step] = dev(rew)
+            energy_buf[step] = dev(info["energy"])
             if args.method == "penalty":
-                torque_buf[step] = torch.as_tensor(torque_term(info, venv), dtype=torch.float32, device=device)
-            term_t = torch.as_tensor(term, device=device)
-            trunc_t = torch.as_tensor(trunc, device=device)
+                torque_buf[step] = dev(torque_term(info, venv))
+            term_t, trunc_t = dev(term, torch.bool), dev(trunc, torch.bool)
             term_buf[step], trunc_buf[step] = term_t, trunc_t
-            done = np.asarray(term) | np.asarray(trunc)
-            if done.any():  # truncation bootstraps from the old episode's last observation
-                fo = torch.as_tensor(info["final_obs"][done], dtype=torch.float32, device=device)
-                with torch.no_grad():
-                    finalval_buf[step, torch.as_tensor(done, device=device)] = critics(obs_rms(fo) if args.norm_obs else fo)
-            if "_episode" in info and np.any(info["_episode"]):
-                msk = np.asarray(info["_episode"])
-                ep_r += list(np.asarray(info["episode"]["r"])[msk]); ep_l += list(np.asarray(info["episode"]["l"])[msk])
-                ep_e += list(np.asarray(info["episode"]["e"])[msk])
+            done_t = term_t | trunc_t
+            # truncation bootstraps from the old episode's last observation (torch.where: no host sync)
+            fo = dev(info["final_obs"])
+            with torch.no_grad():
+                finalval_buf[step] = torch.where(done_t[:, None], critics(obs_rms(fo) if args.norm_obs else fo), 0.0)
+            if "_episode" in info:  # episode statistics summed on the device, averaged per iteration
+                msk = dev(info["_episode"], torch.bool)
+                r_, l_, e_ = (torch.where(msk, dev(info["episode"][k], torch.float64), 0.0) for k in ("r", "l", "e"))
+                ep_n += msk.sum(); ep_r += r_.sum(); ep_l += l_.sum(); ep_e += e_.sum()
+                ep_epl += (e_ / l_.clamp_min(1.0)).sum()
         with torch.no_grad():
-            raw = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+            raw = dev(next_obs)
             last_v = critics(obs_rms(raw) if args.norm_obs else raw)
         nextval_buf = bootstrap_values(val_buf, finalval_buf, last_v, term_buf | trunc_buf)
 
@@ -1088,17 +1104,19 @@ def main(args: Args) -> str:
         writer.add_scalar("charts/style_reward", style_buf.mean().item(), global_step)
         writer.add_scalar("charts/task_reward", task_buf.mean().item(), global_step)
         writer.add_scalar("charts/energy_per_step", energy_buf.mean().item(), global_step)
-        if ep_r:
-            writer.add_scalar("charts/episodic_return", float(np.mean(ep_r)), global_step)
-            writer.add_scalar("charts/episodic_length", float(np.mean(ep_l)), global_step)
-            writer.add_scalar("charts/episodic_energy", float(np.mean(ep_e)), global_step)
-            writer.add_scalar("charts/episodic_energy_per_step", float(np.mean(np.asarray(ep_e) / np.maximum(ep_l, 1))), global_step)
+        n_ep = int(ep_n.item())  # one host sync per iteration
+        ep_means = {k: (v / max(n_ep, 1)).item() for k, v in (("r", ep_r), ("l", ep_l), ("e", ep_e), ("epl", ep_epl))}
+        if n_ep:
+            writer.add_scalar("charts/episodic_return", ep_means["r"], global_step)
+            writer.add_scalar("charts/episodic_length", ep_means["l"], global_step)
+            writer.add_scalar("charts/episodic_energy", ep_means["e"], global_step)
+            writer.add_scalar("charts/episodic_energy_per_step", ep_means["epl"], global_step)
         sps = int((global_step - start_step) / max(time.time() - start_time - eval_time, 1e-9))  # training only
         writer.add_scalar("charts/SPS", sps, global_step)
         print(f"iter {iteration}/{num_iterations} step {global_step} SPS {sps} (rollout {t_roll:.1f}s update {t_upd:.1f}s) "
               f"task_r/step {task_buf.mean().item():.4f} style/step {style_buf.mean().item():.4f} "
               f"energy/step {energy_buf.mean().item():.2f} disc_acc {0.5 * (means['disc_acc_demo'] + means['disc_acc_policy']):.2f}"
-              + (f" ep_return {np.mean(ep_r):.2f} ep_len {np.mean(ep_l):.0f}" if ep_r else ""), flush=True)
+              + (f" ep_return {ep_means['r']:.2f} ep_len {ep_means['l']:.0f}" if n_ep else ""), flush=True)
 
         if args.eval_every > 0 and global_step - last_eval_step >= args.eval_every:
             last_eval_step = global_step

@@ -2,6 +2,7 @@
 
     python scripts/bench_ppo.py                       # 512 envs x 24 steps, 3 iterations per method
     python scripts/bench_ppo.py --num-envs 1024 --iterations 4 --rounds 2
+    python scripts/bench_ppo.py --env-backend warp --device cuda --num-envs 4096 --iterations 5   # MuJoCo Warp
 
 Runs, in one process and on the same machine state: the raw batched simulator
 (Go2VecEnv.step with random actions, no policy), then `pegrad` and `penalty` training runs with
@@ -10,6 +11,8 @@ alternating methods for ``--rounds`` rounds so that a change in machine load hit
 training run's SPS is the script's own charts/SPS (env steps / training wall time, evaluation
 excluded) of its last iteration; the first iteration of each run is warm-up. Prints a table
 and the ratios. Numbers depend on the machine's load: say so when you report them.
+``--env-backend warp --device DEV`` runs the simulator and the networks on DEV (MuJoCo Warp; the
+whole rollout stays on the device); the table is labelled CPU or GPU accordingly.
 """
 
 from __future__ import annotations
@@ -27,16 +30,25 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-def raw_sim_sps(num_envs: int, steps: int, threads) -> float:
+def raw_sim_sps(num_envs: int, steps: int, threads, backend: str = "rollout", device=None) -> float:
     from envs.go2 import Go2VecEnv
-    venv = Go2VecEnv(num_envs=num_envs, seed=0, num_threads=threads)
+    kw = {"device": device} if backend == "warp" else {"num_threads": threads}
+    venv = Go2VecEnv(num_envs=num_envs, seed=0, backend=backend, **kw)
     venv.reset()
     rng = np.random.default_rng(0)
     acts = rng.normal(size=(8, num_envs, 12))
+    sync = lambda: None  # noqa: E731
+    if backend == "warp":
+        import torch
+        acts = torch.as_tensor(acts, dtype=torch.float32, device=venv.device)
+        if venv.device.type == "cuda":
+            sync = torch.cuda.synchronize
     venv.step(acts[0])
+    sync()
     t = time.perf_counter()
     for k in range(steps):
         venv.step(acts[k % 8])
+    sync()
     return steps * num_envs / (time.perf_counter() - t)
 
 
@@ -47,7 +59,8 @@ def train_sps(method: str, a) -> float:
     batch = a.num_envs * a.num_steps
     argv = ["--method", method, "--num-envs", str(a.num_envs), "--num-steps", str(a.num_steps),
             "--total-timesteps", str(batch * a.iterations), "--run-dir", d, "--eval-every", "0",
-            "--checkpoint-every", str(10 ** 12), "--no-cuda"]
+            "--checkpoint-every", str(10 ** 12)]
+    argv += ["--env-backend", a.env_backend] + (["--device", a.device] if a.device else ["--no-cuda"])
     if a.env_threads:
         argv += ["--env-threads", str(a.env_threads)]
     argv += ["--num-threads", str(a.torch_threads)]
@@ -74,14 +87,21 @@ def main():
     p.add_argument("--env-threads", type=int, default=None, help="simulator threads (default: the env's)")
     p.add_argument("--torch-threads", type=int, default=1,
                    help="torch threads of the training runs (1: best on a shared, oversubscribed machine)")
+    p.add_argument("--env-backend", default="rollout", choices=("rollout", "loop", "warp"))
+    p.add_argument("--device", default=None, help="networks + warp simulator device (default: CPU networks)")
     a = p.parse_args()
     import torch
+    if a.env_backend == "warp" and a.device is None:
+        from envs.go2_warp import default_device
+        a.device = default_device()
+    label = "GPU" if (a.device or "cpu").startswith("cuda") else "CPU"
     print(f"machine: {os.cpu_count()} CPUs, torch threads {a.torch_threads}, "
           f"load average {os.getloadavg()[0]:.2f} (shared machine: other jobs change the numbers)")
+    print(f"simulator backend {a.env_backend}, device {a.device or 'cpu'} ({label})")
     res = {"raw": [], "pegrad": [], "penalty": []}
     phases = {"pegrad": [], "penalty": []}
     for r in range(a.rounds):
-        res["raw"].append(raw_sim_sps(a.num_envs, a.raw_steps, a.env_threads))
+        res["raw"].append(raw_sim_sps(a.num_envs, a.raw_steps, a.env_threads, a.env_backend, a.device))
         order = ("pegrad", "penalty") if r % 2 == 0 else ("penalty", "pegrad")
         for m in order:
             rate, roll, upd = train_sps(m, a)
@@ -90,7 +110,8 @@ def main():
         print(f"round {r + 1}: raw {res['raw'][-1]:.0f}  pegrad {res['pegrad'][-1]:.0f}  penalty {res['penalty'][-1]:.0f}",
               flush=True)
     med = {k: float(np.median(v)) for k, v in res.items()}
-    print(f"\n{a.num_envs} envs x {a.num_steps} steps, {a.iterations} iterations per run, {a.rounds} rounds (median)")
+    print(f"\n[{label}, {a.env_backend} backend] {a.num_envs} envs x {a.num_steps} steps, {a.iterations} iterations per run, "
+          f"{a.rounds} rounds (median)")
     print(f"{'what':<28} | {'steps/s':>9} | {'vs raw sim':>10}")
     print("-" * 54)
     for k, name in (("raw", "raw simulator (random a)"), ("penalty", "train: penalty"), ("pegrad", "train: pegrad")):

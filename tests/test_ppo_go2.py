@@ -355,3 +355,27 @@ def test_bad_cli_one_line_no_traceback(argv):
     lines = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), p.stdout + p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_warp_backend_run_writes_the_same_scalars(tmp_path):
+    """A tiny run on the MuJoCo Warp backend (Warp's cpu device) logs the same scalar tags at the
+    same steps as the C backend, all finite, and resumes from its own checkpoint."""
+    try:
+        from envs.go2 import Go2VecEnv
+        import torch as _t
+        v = Go2VecEnv(num_envs=1, seed=0, backend="warp", device="cpu")
+        v.reset()
+        v.step(_t.zeros(1, 12))
+    except Exception as e:  # noqa: BLE001
+        pytest.skip(f"MuJoCo Warp cannot run on this machine: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+    c, w = str(tmp_path / "c"), str(tmp_path / "w")
+    common = TINY + ["--method", "pegrad", "--total-timesteps", "128", "--eval-every", "0", "--checkpoint-every", "64"]
+    run(common + ["--run-dir", c])
+    run(common + ["--run-dir", w, "--env-backend", "warp", "--device", "cpu"])
+    sc, sw = scalars(c), scalars(w)
+    assert set(sw) == set(sc) and len(sw) > 20
+    assert all(math.isfinite(v) for v in sw.values())
+    ck = torch.load(os.path.join(w, "checkpoints", "last.pt"), weights_only=False)
+    assert ck["args"]["env_backend"] == "warp" and ck["env_state"]["backend"] == "warp"
+    run(["--resume", w, "--total-timesteps", "192"])
+    assert ("losses/disc_loss", 192) in scalars(w)
