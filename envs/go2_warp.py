@@ -18,7 +18,8 @@ there; nothing is redefined here). What runs where:
   tensors that share memory with the Warp arrays (``warp.to_torch``); no per-env Python loop.
   Domain randomisation writes the batched model fields ``geom_friction``, ``body_mass`` and
   ``body_inertia`` (one row per world, no model copies) and recomputes the mass-dependent
-  constants with ``mujoco_warp.set_const``, as the C backends call ``mj_setConst``.
+  constants (``dof_invweight0``, ``body_invweight0``, ``body_subtreemass``) exactly as the C
+  backends' ``mj_setConst`` does, in batched torch (:class:`InertiaConstants`).
 
 **The difference from the C backends (the one place it is documented):** ``reset``, ``step``,
 ``final_obs``, ``info`` values, ``amp_obs()``, ``base_pos()``, ``base_lin_vel()`` and
@@ -56,14 +57,12 @@ wp.config.log_level = getattr(wp, "LOG_WARNING", 30)  # no "Module ... load" lin
 import mujoco  # noqa: E402
 import mujoco_warp as mjw  # noqa: E402
 
-from mujoco_warp import SetConstGroup as _SetConstGroup  # noqa: E402
-
 from envs import go2  # noqa: E402
 from envs.energy import check_energy_mode, check_energy_weights  # noqa: E402
 
 #: batched (one row per world) model fields: the randomised ones and the constants derived from them
 DR_FIELDS = ("geom_friction", "body_mass", "body_inertia")
-DERIVED_FIELDS = ("body_invweight0", "dof_invweight0", "body_subtreemass", "actuator_acc0")
+DERIVED_FIELDS = ("body_invweight0", "dof_invweight0", "body_subtreemass")
 
 
 def kernel_cache_dir() -> str:
@@ -170,6 +169,71 @@ class TorchSampler:
         self.gen.set_state(s)
 
 
+# ------------------------------------------------------------------ mass-dependent model constants
+class InertiaConstants:
+    """``dof_invweight0``, ``body_invweight0`` and ``body_subtreemass`` of N randomised models, in
+    batched torch: what ``mj_setConst`` computes (the C backends call it after randomising).
+
+    At qpos0 the joint-space inertia is affine in the per-body masses and principal inertias:
+    ``M = diag(armature) + sum_b m_b Jp_b' Jp_b + sum_b,l I_bl (Jr_b' r_bl)(r_bl' Jr_b)`` with the
+    body Jacobians at the body's centre of mass (``Jp``, ``Jr``) and its principal axes ``r_bl``
+    (none of which depend on the masses). They are computed once with C MuJoCo; each call then
+    inverts N 18x18 matrices (float64) and takes MuJoCo's averages: diag(M^-1) per dof (a free
+    joint's 3 translations and 3 rotations averaged), mean diag(J M^-1 J') per body for translation
+    and rotation (one falling back on the other below mjMINVAL, zero for the world and welded bodies).
+    Equal to mj_setConst to float64 round-off (tested) and far cheaper on the GPU than
+    ``mujoco_warp.set_const`` (a few batched ops instead of ~100 kernel launches)."""
+
+    def __init__(self, m: mujoco.MjModel, device: torch.device):
+        d = mujoco.MjData(m)
+        d.qpos[:] = m.qpos0
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        nv, nb = m.nv, m.nbody
+        jp, jr = np.zeros((nb, 3, nv)), np.zeros((nb, 3, nv))
+        for b in range(1, nb):
+            mujoco.mj_jacBodyCom(m, d, jp[b], jr[b], b)
+        rot = d.ximat.reshape(nb, 3, 3)
+        jr_axes = np.einsum("bkl,bki->bli", rot, jr)                    # r_bl' Jr_b
+        avg = np.zeros((nv, nv))                                        # dof averaging of MuJoCo
+        for j in range(m.njnt):
+            adr, t = m.jnt_dofadr[j], m.jnt_type[j]
+            groups = {int(mujoco.mjtJoint.mjJNT_FREE): ((0, 3), (3, 6)),
+                      int(mujoco.mjtJoint.mjJNT_BALL): ((0, 3),)}.get(int(t), ((0, 1),))
+            for a, b in groups:
+                avg[adr + a:adr + b, adr + a:adr + b] = 1.0 / (b - a)
+        sub = np.zeros((nb, nb))                                        # sub[b, c] = c in subtree(b)
+        for c in range(nb):
+            b = c
+            while True:
+                sub[b, c] = 1.0
+                if b == 0:
+                    break
+                b = m.body_parentid[b]
+        f64 = dict(dtype=torch.float64, device=device)
+        self.arm = torch.as_tensor(np.diag(m.dof_armature), **f64)
+        self.P = torch.as_tensor(np.einsum("bki,bkj->bij", jp, jp), **f64)
+        self.Q = torch.as_tensor(np.einsum("bli,blj->blij", jr_axes, jr_axes), **f64)
+        self.jp, self.jr = torch.as_tensor(jp, **f64), torch.as_tensor(jr, **f64)
+        self.avg = torch.as_tensor(avg, **f64)
+        self.sub = torch.as_tensor(sub, **f64)
+        self.moving = torch.as_tensor((m.body_weldid != 0) & (np.arange(nb) != 0), device=device)
+
+    def __call__(self, mass: torch.Tensor, inertia: torch.Tensor):
+        """(N, nbody) masses, (N, nbody, 3) inertias -> dof_invweight0 (N, nv), body_invweight0
+        (N, nbody, 2), body_subtreemass (N, nbody), float64."""
+        mass, inertia = mass.double(), inertia.double()
+        M = self.arm + torch.einsum("nb,bij->nij", mass, self.P) + torch.einsum("nbl,blij->nij", inertia, self.Q)
+        minv = torch.linalg.inv(M)
+        dof = minv.diagonal(dim1=1, dim2=2) @ self.avg.T
+        tr = torch.einsum("bki,nij,bkj->nb", self.jp, minv, self.jp) / 3.0
+        rt = torch.einsum("bki,nij,bkj->nb", self.jr, minv, self.jr) / 3.0
+        tiny = mujoco.mjMINVAL
+        tr, rt = torch.where((tr < tiny) & (rt > tiny), rt, tr), torch.where((rt < tiny) & (tr > tiny), tr, rt)
+        body = torch.where(self.moving[:, None], torch.stack([tr, rt], -1), 0.0)
+        return dof, body, mass @ self.sub.T
+
+
 # ------------------------------------------------------------------ simulation core
 class WarpSim:
     """N Go2 worlds of one MuJoCo Warp model (batched randomised fields), stepped one policy step
@@ -194,7 +258,7 @@ class WarpSim:
             self.m = mjw.put_model(m, batch_sizes=batch)
             # hitting the solver's iteration limit is silent in C MuJoCo too; keep the buffer warnings
             if hasattr(mjw, "OverflowType"):
-                self.m.opt.warn_overflow &= ~int(mjw.OverflowType.ITERATIONS)
+                self.m.opt.warn_overflow &= ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
             self.d = mjw.put_data(m, d0, nworld=self.n, nconmax=go2.WARP_NCONMAX, njmax=go2.WARP_NJMAX)
             self._w = wp.array(np.asarray(energy_weights, np.float32), dtype=float)
             self._e_abs = wp.zeros(self.n, dtype=float)
@@ -210,6 +274,8 @@ class WarpSim:
             self.geom_friction = t(self.m.geom_friction)     # (N, ngeom, 3)
             self.body_mass = t(self.m.body_mass)             # (N, nbody)
             self.body_inertia = t(self.m.body_inertia)       # (N, nbody, 3)
+            self._derived = [t(getattr(self.m, f)) for f in DERIVED_FIELDS]
+            self._inertia_constants = InertiaConstants(m, self.device)
         self._graph = None
         if (self.wp_device.is_cuda if graph is None else bool(graph)) and self.wp_device.is_cuda:
             # CUDA graph of one policy step; the warm-up run loads every module before the capture
@@ -257,14 +323,11 @@ class WarpSim:
             ts.wait_stream(ws)          # torch waits for Warp's results
 
     def set_const(self) -> None:
-        """Recompute the mass-dependent model constants of every world (after randomisation)."""
-        ws, ts = self._streams()
-        if ws is not None:
-            ws.wait_stream(ts)
-        with wp.ScopedDevice(self.wp_device):
-            mjw.set_const(self.m, self.d, groups=_SetConstGroup.FIXED | _SetConstGroup.INERT0, restore=False)
-        if ts is not None:
-            ts.wait_stream(ws)
+        """Recompute the mass-dependent model constants of every world (after randomisation), as
+        the C backends' ``mj_setConst`` (see :class:`InertiaConstants`)."""
+        dof, body, sub = self._inertia_constants(self.body_mass, self.body_inertia)
+        for dst, x in zip(self._derived, (body, dof, sub)):
+            dst.copy_(x.reshape(dst.shape))
 
     def close(self) -> None:
         self._graph = None

@@ -615,6 +615,9 @@ def test_warp_matches_rollout_backend(warp_backend):
     sim = c._task.sim
     np.testing.assert_allclose(w.sim.body_mass.numpy(), [sim.model(i).body_mass for i in range(n)], rtol=1e-6)
     np.testing.assert_allclose(w.sim.geom_friction.numpy(), [sim.model(i).geom_friction for i in range(n)], rtol=1e-6)
+    for name in warp_backend.DERIVED_FIELDS:  # the constants mj_setConst derives from the masses
+        got = warp_backend.wp.to_torch(getattr(w.sim.m, name)).numpy()
+        np.testing.assert_allclose(got, [getattr(sim.model(i), name) for i in range(n)], rtol=1e-5, err_msg=name)
     for steps in (c._task.episode_step, w.episode_step):  # env 0 truncates, 1 is pushed, 2 resamples
         steps[0], steps[1], steps[2] = go2.MAX_EPISODE_STEPS - 20, go2.PUSH_STEPS - 10, go2.COMMAND_RESAMPLE_STEPS - 5
     rng = np.random.default_rng(0)
