@@ -224,7 +224,7 @@ class InertiaConstants:
         (N, nbody, 2), body_subtreemass (N, nbody), float64."""
         mass, inertia = mass.double(), inertia.double()
         M = self.arm + torch.einsum("nb,bij->nij", mass, self.P) + torch.einsum("nbl,blij->nij", inertia, self.Q)
-        minv = torch.linalg.inv(M)
+        minv = torch.linalg.inv_ex(M).inverse  # _ex: no error check, so no host sync on the GPU
         dof = minv.diagonal(dim1=1, dim2=2) @ self.avg.T
         tr = torch.einsum("bki,nij,bkj->nb", self.jp, minv, self.jp) / 3.0
         rt = torch.einsum("bki,nij,bkj->nb", self.jr, minv, self.jr) / 3.0
@@ -250,8 +250,7 @@ class WarpSim:
         self.device = torch.device(wp.device_to_torch(self.wp_device))
         m = self.mjm
         self.nq, self.nv, self.nu, self.nbody = m.nq, m.nv, m.nu, m.nbody
-        d0 = mujoco.MjData(m)
-        d0.qpos[3] = 1.0
+        d0 = mujoco.MjData(m)  # qpos0: the model's standing-height pose (a placeholder until reset)
         mujoco.mj_forward(m, d0)
         batch = {f: self.n for f in DR_FIELDS + DERIVED_FIELDS} if batched_model else {}
         with wp.ScopedDevice(self.wp_device):
@@ -285,9 +284,8 @@ class WarpSim:
                 with wp.ScopedCapture(self.wp_device) as cap:
                     self._substeps()
             self._graph = cap.graph
-        self.qpos.zero_()
+        self.qpos.copy_(torch.as_tensor(m.qpos0, dtype=torch.float32, device=self.device))
         self.qvel.zero_()
-        self.qpos[:, 3] = 1.0
 
     # ---- stepping
     def _substeps(self) -> None:
