@@ -72,7 +72,8 @@ def kernel_cache_dir() -> str:
 
 
 def default_device() -> str:
-    return "cuda" if wp.is_cuda_available() else "cpu"
+    """"cuda" where both Warp and torch can use a GPU (they share its memory), else "cpu"."""
+    return "cuda" if wp.is_cuda_available() and torch.cuda.is_available() else "cpu"
 
 
 @wp.kernel

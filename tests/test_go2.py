@@ -550,9 +550,9 @@ class _ReplayCStreams:
     seed + i) in the C backend's order, so both backends see the same initial states, commands,
     pushes, noise and randomised model parameters. Python loops: test use only."""
 
-    def __init__(self, seed, n, nbody):
+    def __init__(self, seed, n, nbody, device="cpu"):
         self.rngs = [np.random.default_rng(seed + i) for i in range(n)]
-        self.n, self.nbody = n, nbody
+        self.n, self.nbody, self.device = n, nbody, device
 
     def _cmd(self, r):  # the C backend's _sample_command
         if r.random() < go2.ZERO_COMMAND_PROB:
@@ -567,7 +567,7 @@ class _ReplayCStreams:
         out = np.zeros((self.n, width))
         for i in np.flatnonzero(mask.cpu().numpy()):
             out[i] = draw(self.rngs[i])
-        return torch.as_tensor(out, dtype=torch.float32)
+        return torch.as_tensor(out, dtype=torch.float32, device=self.device)
 
     def command(self, mask):
         return self._each(mask, 3, self._cmd)
@@ -592,7 +592,18 @@ class _ReplayCStreams:
                 "joint": x[:, nb + 2:nb + 14], "vel": x[:, nb + 14:nb + 20], "command": x[:, nb + 20:]}
 
 
-def test_warp_matches_rollout_backend(warp_backend):
+def _warp_devices():
+    """Warp's cpu device always; CUDA too where Warp and torch both see a GPU (not on CI)."""
+    try:
+        import torch
+        import warp
+        return ["cpu"] + (["cuda"] if warp.is_cuda_available() and torch.cuda.is_available() else [])
+    except Exception:  # noqa: BLE001 (no Warp: the fixture skips with the reason)
+        return ["cpu"]
+
+
+@pytest.mark.parametrize("device", _warp_devices())
+def test_warp_matches_rollout_backend(warp_backend, device):
     """N = 4, 50 policy steps with domain randomisation, observation noise, a truncation reset, a
     push, a command resample and an explicitly set model parameter, from the same draws.
 
@@ -605,18 +616,21 @@ def test_warp_matches_rollout_backend(warp_backend):
     import torch
     n, seed = 4, 3
     c = go2.Go2VecEnv(num_envs=n, seed=seed, backend="rollout", num_threads=1, model_options=go2.GPU_MODEL_OPTIONS)
-    w = go2.Go2VecEnv(num_envs=n, seed=seed, backend="warp", device="cpu")
+    w = go2.Go2VecEnv(num_envs=n, seed=seed, backend="warp", device=device)
     assert isinstance(w, warp_backend.Go2WarpVecEnv) and isinstance(w, go2.Go2VecEnv)
-    assert w.sim.model_options == go2.GPU_MODEL_OPTIONS
-    w.sampler = _ReplayCStreams(seed, n, w.nbody)
+    assert w.sim.model_options == go2.GPU_MODEL_OPTIONS and w.device.type == device
+    w.sampler = _ReplayCStreams(seed, n, w.nbody, w.device)
     oc, ow = c.reset(), w.reset()
-    assert torch.is_tensor(ow) and ow.dtype == torch.float32
-    np.testing.assert_allclose(ow.numpy(), oc, atol=1e-6)
+    assert torch.is_tensor(ow) and ow.dtype == torch.float32 and ow.device.type == device
+
+    def np_(x):
+        return x.detach().cpu().numpy()
+    np.testing.assert_allclose(np_(ow), oc, atol=1e-6)
     sim = c._task.sim
-    np.testing.assert_allclose(w.sim.body_mass.numpy(), [sim.model(i).body_mass for i in range(n)], rtol=1e-6)
-    np.testing.assert_allclose(w.sim.geom_friction.numpy(), [sim.model(i).geom_friction for i in range(n)], rtol=1e-6)
+    np.testing.assert_allclose(np_(w.sim.body_mass), [sim.model(i).body_mass for i in range(n)], rtol=1e-6)
+    np.testing.assert_allclose(np_(w.sim.geom_friction), [sim.model(i).geom_friction for i in range(n)], rtol=1e-6)
     for name in warp_backend.DERIVED_FIELDS:  # the constants mj_setConst derives from the masses
-        got = warp_backend.wp.to_torch(getattr(w.sim.m, name)).numpy()
+        got = np_(warp_backend.wp.to_torch(getattr(w.sim.m, name)))
         np.testing.assert_allclose(got, [getattr(sim.model(i), name) for i in range(n)], rtol=1e-5, err_msg=name)
     for steps in (c._task.episode_step, w.episode_step):  # env 0 truncates, 1 is pushed, 2 resamples
         steps[0], steps[1], steps[2] = go2.MAX_EPISODE_STEPS - 20, go2.PUSH_STEPS - 10, go2.COMMAND_RESAMPLE_STEPS - 5
@@ -626,29 +640,29 @@ def test_warp_matches_rollout_backend(warp_backend):
         if t == 25:  # a model parameter set explicitly on both: env 3's friction
             sim.model(3).geom_friction[:, 0] = 0.55
             sim.set_const(3)
-            fr = w.sim.geom_friction.clone()
+            fr = np_(w.sim.geom_friction)
             fr[3, :, 0] = 0.55
             w.set_model_params(friction=fr)
         a = rng.normal(0.0, 0.5, (n, 12))
         oc, rc, tec, trc, ic = c.step(a)
-        ow, rw, tew, trw, iw = w.step(torch.as_tensor(a, dtype=torch.float32))
-        np.testing.assert_allclose(ow.numpy(), oc, atol=1e-4)
-        np.testing.assert_allclose(iw["final_obs"].numpy(), ic["final_obs"], atol=1e-4)
-        np.testing.assert_allclose(rw.numpy(), rc, atol=5e-6)
+        ow, rw, tew, trw, iw = w.step(torch.as_tensor(a, dtype=torch.float32, device=w.device))
+        np.testing.assert_allclose(np_(ow), oc, atol=1e-4)
+        np.testing.assert_allclose(np_(iw["final_obs"]), ic["final_obs"], atol=1e-4)
+        np.testing.assert_allclose(np_(rw), rc, atol=5e-6)
         for k, v in ic["reward_terms"].items():
-            np.testing.assert_allclose(iw["reward_terms"][k].numpy(), v, atol=5e-6, err_msg=k)
+            np.testing.assert_allclose(np_(iw["reward_terms"][k]), v, atol=5e-6, err_msg=k)
         for k in ("energy", "energy_abs_torque", "energy_mech_power", "torque_sq"):
-            np.testing.assert_allclose(iw[k].numpy(), ic[k], rtol=1e-4, err_msg=k)
-        np.testing.assert_allclose(iw["amp_obs"].numpy(), ic["amp_obs"], atol=2e-3)
-        np.testing.assert_array_equal(tew.numpy(), tec)
-        np.testing.assert_array_equal(trw.numpy(), trc)
-        np.testing.assert_array_equal(iw["_episode"].numpy(), ic["_episode"])
-        np.testing.assert_array_equal(iw["episode"]["l"].numpy(), ic["episode"]["l"])
-        np.testing.assert_allclose(iw["episode"]["e"].numpy(), ic["episode"]["e"], rtol=1e-4)
-        np.testing.assert_allclose(iw["command"].numpy(), ic["command"], atol=1e-6)
+            np.testing.assert_allclose(np_(iw[k]), ic[k], rtol=1e-4, err_msg=k)
+        np.testing.assert_allclose(np_(iw["amp_obs"]), ic["amp_obs"], atol=2e-3)
+        np.testing.assert_array_equal(np_(tew), tec)
+        np.testing.assert_array_equal(np_(trw), trc)
+        np.testing.assert_array_equal(np_(iw["_episode"]), ic["_episode"])
+        np.testing.assert_array_equal(np_(iw["episode"]["l"]), ic["episode"]["l"])
+        np.testing.assert_allclose(np_(iw["episode"]["e"]), ic["episode"]["e"], rtol=1e-4)
+        np.testing.assert_allclose(np_(iw["command"]), ic["command"], atol=1e-6)
         ends += int(ic["_episode"].sum())
         if t == 10:  # the push set env 1's base velocity (the same draw on both)
-            np.testing.assert_allclose(w.base_lin_vel().numpy(), c.base_lin_vel(), atol=1e-4)
+            np.testing.assert_allclose(np_(w.base_lin_vel()), c.base_lin_vel(), atol=1e-4)
     assert ends >= 1 and tec.dtype == bool
     c.close()
 
