@@ -55,10 +55,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from envs.energy import ENERGY_MODES
+
 SCRIPT = "ppo_pegrad_go2"
 ENV_ID = "go2-saw"
 METHODS = ("pegrad", "lambda", "penalty", "pegrad-chain")
-ENERGY_MODES = ("abs_torque", "mech_power")
 PAPER_TORQUE_WEIGHT = 0.0002  # the paper's torque-penalty weight (Appendix table)
 
 

@@ -60,6 +60,8 @@ class Args:
     """energy per step: `abs_torque` (sum |actuator force|, the paper's) or `mech_power` (sum |force * velocity|)"""
     small_control: bool = False
     """H1 tasks only: keep HumanoidBench's own `small_control` factor in the reward (the paper's Base)"""
+    energy_weight: float = 1.0
+    """uniform weight on every actuator's energy (e x weight); e.g. 100 for the energy-dominated regime check"""
 
     # algorithm (defaults: the paper's hyperparameter table)
     total_timesteps: int = 2_000_000
@@ -85,9 +87,9 @@ class Args:
     lam: float = 0.01
     """energy trade-off weight lambda >= 0 in the actor loss (paper grid: 0, 0.001, 0.01, 0.1, 0.5)"""
     alpha: float = 0.2
-    """entropy coefficient (fixed unless --autotune)"""
-    autotune: bool = False
-    """automatic entropy tuning towards entropy -act_dim"""
+    """entropy coefficient: fixed with --no-autotune, else the initial value of the tuned one"""
+    autotune: bool = True
+    """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
 
     # networks
     arch: str = "simba"
@@ -332,6 +334,10 @@ def validate(args: Args) -> None:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0 or args.alpha < 0:
         fail("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha >= 0")
+    if args.autotune and args.alpha <= 0:
+        fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
+    if not (np.isfinite(args.energy_weight) and args.energy_weight > 0):
+        fail(f"--energy-weight must be a positive number, got {args.energy_weight}")
     if not np.isfinite(args.lam) or args.lam < 0:
         fail(f"--lam must be a finite number >= 0 (paper grid: 0, 0.001, 0.01, 0.1, 0.5), got {args.lam}")
     if args.small_control and not args.env.startswith("h1-"):
@@ -345,7 +351,8 @@ def env_options(args: Args) -> dict:
 def make_env(args: Args, seed: int):
     import envs
 
-    return envs.make_env(args.env, seed=seed, energy=args.energy, **env_options(args))
+    weights = None if args.energy_weight == 1.0 else args.energy_weight
+    return envs.make_env(args.env, seed=seed, energy=args.energy, energy_weights=weights, **env_options(args))
 
 
 def checkpoint_path(path: str) -> str:
@@ -390,23 +397,51 @@ def load_policy(ckpt: dict, device="cpu"):
     return policy
 
 
-def evaluate(actor: Actor, stats, args: Args, device) -> dict:
-    """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time)."""
+def evaluate(actor: Actor, stats, args: Args, device, qf: Critics | None = None, energy_scale=None) -> dict:
+    """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time).
+
+    With ``qf`` and ``energy_scale``, also the energy critic's bias: ``Q_e(s_t, a_t)`` at the
+    evaluated states and actions against the Monte-Carlo discounted energy ``sum_k gamma^k
+    e_{t+k}`` of the same episode, over the steps whose discounted tail beyond a time-limit
+    truncation weighs < 1e-3 (all steps of a terminated episode). The critic's targets
+    follow the stochastic policy, so part of the gap is the policy's noise, not critic error.
+    """
     env = make_env(args, seed=args.seed + 100_000)
     rets, energies, lengths = [], [], []
+    q_pred = q_mc = 0.0
+    n_q = 0
+    horizon = int(np.ceil(np.log(1e-3) / np.log(args.gamma))) if 0 < args.gamma < 1 else 0
     for ep in range(args.eval_episodes):
         obs, _ = env.reset(seed=args.seed + 100_000 + ep)
+        xs, acts, es = [], [], []
         while True:
             with torch.no_grad():
-                a = actor.act(normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats))[0]
+                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats)
+                a = actor.act(x)[0]
             obs, _, term, trunc, info = env.step(a.cpu().numpy())
+            xs.append(x[0]); acts.append(a); es.append(info["energy"])
             if term or trunc:
                 ep_info = info["episode"]
                 rets.append(ep_info["r"]); energies.append(ep_info["e"]); lengths.append(ep_info["l"])
                 break
+        n_valid = len(es) if term else max(len(es) - horizon, 0)
+        if qf is not None and energy_scale is not None and n_valid > 0:
+            g = np.zeros(len(es))
+            acc = 0.0
+            for t in range(len(es) - 1, -1, -1):
+                acc = es[t] + args.gamma * acc
+                g[t] = acc
+            with torch.no_grad():
+                q = qf(torch.stack(xs[:n_valid]), torch.stack(acts[:n_valid]))
+                qe = energy_scale * torch.max(q[2], q[3])
+            q_pred += float(qe.sum()); q_mc += float(g[:n_valid].sum()); n_q += n_valid
     env.close()
-    return {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
-            "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths))}
+    out = {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
+           "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths))}
+    if n_q:
+        out.update(qe_pred=q_pred / n_q, qe_mc=q_mc / n_q, qe_bias=(q_pred - q_mc) / n_q,
+                   qe_rel_bias=(q_pred - q_mc) / max(abs(q_mc), 1e-12))
+    return out
 
 
 def actor_gradient(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha: float, energy_scale: float,
@@ -469,7 +504,7 @@ def main(args: Args) -> None:
     log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
                              requires_grad=True)
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    alpha = float(log_alpha.exp()) if args.autotune else args.alpha
+    alpha = float(log_alpha.detach().exp()) if args.autotune else args.alpha
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
@@ -484,7 +519,7 @@ def main(args: Args) -> None:
         a_optimizer.load_state_dict(c["a_optimizer"])
         with torch.no_grad():
             log_alpha.copy_(c["log_alpha"])
-        alpha = float(log_alpha.exp()) if args.autotune else args.alpha
+        alpha = float(log_alpha.detach().exp()) if args.autotune else args.alpha
         obs_rms.load_state_dict(c["obs_rms"])
         if c.get("buffer") is None:
             print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
@@ -593,7 +628,7 @@ def main(args: Args) -> None:
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
-                        alpha = float(log_alpha.exp())
+                        alpha = float(log_alpha.detach().exp())
             if global_step % args.target_network_frequency == 0:
                 with torch.no_grad():
                     for p, tp in zip(qf.parameters(), qf_target.parameters()):
@@ -617,7 +652,7 @@ def main(args: Args) -> None:
             print(f"step={step} return={last_ep.get('r', float('nan')):.2f} "
                   f"energy/step={last_ep.get('e_mean', float('nan')):.3f} SPS={sps}", flush=True)
         if (args.eval_every and step % args.eval_every == 0) or step == args.total_timesteps:
-            ev = evaluate(actor, obs_rms.torch_stats(device), args, device)
+            ev = evaluate(actor, obs_rms.torch_stats(device), args, device, qf, energy_scale)
             for k, v in ev.items():
                 writer.add_scalar(f"eval/{k}", v, step)
             print(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}", flush=True)

@@ -6,11 +6,20 @@ energy cost. The actor gets two gradients from ONE forward pass (one sampled
 action, one log-prob):
 
     g_R = grad L_R,   L_R = E[alpha log pi - min(Q_r1, Q_r2)]
-    g_E = grad L_E,   L_E = E[alpha log pi + max(Q_e1, Q_e2)]
+    g_E = grad L_E,   L_E = E[alpha log pi + max(Q_e1, Q_e2)]   (--energy-loss paper)
+                      L_E = E[max(Q_e1, Q_e2)]                  (--energy-loss critic)
 
 g_E is projected onto the orthogonal complement of g_R, rescaled to norm at
 most ||g_R||, and g_R + g_E_perp is handed to Adam as the gradient
-(``pegrad_project``). There is no trade-off weight.
+(``pegrad_project``). There is no trade-off weight. With ``--projection adam``
+the orthogonality and the norm cap hold in the metric of Adam's diagonal
+preconditioner P (``g_R . P g_E_perp = 0``), so the step Adam applies has an
+energy part that leaves L_R unchanged to first order (the plain projection's
+does not: Adam rescales each coordinate). ``--energy-units normalised`` puts
+Q_e / s in L_E (s: the warm-up mean energy per step), which makes the update
+independent of the units energy is measured in. docs/cpu_fidelity.md has the
+measurements behind the defaults; ``--energy-loss paper --energy-units raw
+--projection plain`` is the paper's exact form.
 
     python sac_pegrad.py --env dog-run
     python sac_pegrad.py --env h1-walk --hidden-dim 512
@@ -38,6 +47,7 @@ import random
 import sys
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -71,6 +81,8 @@ class Args:
     """energy per step: `abs_torque` (sum |actuator force|, the paper's) or `mech_power` (sum |force * velocity|)"""
     small_control: bool = False
     """H1 tasks only: keep HumanoidBench's own `small_control` factor in the reward (the paper's Base)"""
+    energy_weight: float = 1.0
+    """uniform weight on every actuator's energy (e x weight); e.g. 100 for the energy-dominated regime check"""
 
     # algorithm (defaults: the paper's hyperparameter table)
     total_timesteps: int = 2_000_000
@@ -94,9 +106,15 @@ class Args:
     target_network_frequency: int = 1
     """target network update frequency (in critic updates)"""
     alpha: float = 0.2
-    """entropy coefficient (fixed unless --autotune)"""
-    autotune: bool = False
-    """automatic entropy tuning towards entropy -act_dim"""
+    """entropy coefficient: fixed with --no-autotune, else the initial value of the tuned one"""
+    autotune: bool = True
+    """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
+    energy_loss: Literal["paper", "critic"] = "paper"
+    """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
+    energy_units: Literal["raw", "normalised"] = "raw"
+    """Q_e in the actor's energy loss: `raw` (env energy units, the paper's) or `normalised` (Q_e / s)"""
+    projection: Literal["plain", "adam"] = "plain"
+    """`plain` (Algorithm 1) or `adam`: orthogonal to g_R and norm-capped in Adam's preconditioned metric"""
 
     # networks
     arch: str = "simba"
@@ -117,6 +135,8 @@ class Args:
     """episodes per evaluation (the paper: 50)"""
     log_every: int = 1_000
     """log losses and projection diagnostics every this many env steps"""
+    diag_every: int = 100
+    """every this many env steps, also log the gradient parts and the applied Adam step's effects (0: never)"""
     print_every: int = 10_000
     """console status line every this many env steps"""
     checkpoint_every: int = 100_000
@@ -134,7 +154,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 # ----------------------------------------------------------------------------- projection
-def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
+def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor | None = None, eps: float = 1e-300):
     """PEGrad (Algorithm 1) on two flat gradients; returns ``(update, stats)``.
 
     ``g_E_perp = g_E - (g_R.g_E / g_R.g_R) g_R``; if ``||g_E_perp|| > ||g_R||`` it is
@@ -144,29 +164,104 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     (or bf16) gradient, so huge, tiny or very unequal norms neither overflow nor
     underflow; the update comes back in the input dtype.
 
+    ``precond`` (flat, positive; ``adam_precond``): the same construction in the
+    metric ``<x, y>_P = x . P y`` -- ``g_R . P g_E_perp = 0`` and ``||g_E_perp||_P <=
+    ||g_R||_P`` -- so that the step a diagonal preconditioner applies, ``P (g_R +
+    g_E_perp)``, has an energy part orthogonal to g_R. ``None``: Euclidean (the paper's).
+
     Zero gradients: ``g_R = 0`` gives ``update = 0`` (the norm bound
     ``||g_E_perp|| <= ||g_R|| = 0`` leaves no room for an energy step); ``g_E = 0``
     gives ``update = g_R``; never NaN.
 
-    ``stats`` (0-dim tensors): ``cos`` (cosine of g_R, g_E), ``norm_gr``, ``norm_ge``,
-    ``norm_ge_perp`` (after the rescale), ``rescaled`` (1.0 where the rescale fired).
-    ``update - g_r`` is the rescaled ``g_E_perp``.
+    ``stats`` (0-dim tensors): ``cos`` (Euclidean cosine of g_R, g_E), ``norm_gr``,
+    ``norm_ge``, ``norm_ge_perp`` (Euclidean, after the rescale), ``rescaled`` (1.0
+    where the rescale fired). ``update - g_r`` is the rescaled ``g_E_perp``.
     """
     r = g_r.to(torch.float64, copy=True)
     perp = g_e.to(torch.float64, copy=True)  # becomes g_E_perp in place (fewest passes over the vector)
     rr, ee, re = r @ r, perp @ perp, r @ perp
-    perp.addcmul_(r, -re / rr.clamp_min(eps))  # zero coefficient when g_R = 0
-    n_r, n_e, n_p = rr.sqrt(), ee.sqrt(), torch.linalg.vector_norm(perp)
+    if precond is None:
+        m_rr, m_re = rr, re
+    else:
+        p = precond.to(torch.float64)
+        pr = p * r
+        m_rr, m_re = pr @ r, pr @ perp
+    perp.addcmul_(r, -m_re / m_rr.clamp_min(eps))  # zero coefficient when g_R = 0
+    n_p_euc = torch.linalg.vector_norm(perp)
+    n_r, n_p = (rr.sqrt(), n_p_euc) if precond is None else (m_rr.sqrt(), (perp * p @ perp).sqrt())
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
     update = r.addcmul_(perp, scale)
     stats = {
-        "cos": re / (n_r * n_e).clamp_min(eps),
-        "norm_gr": n_r,
-        "norm_ge": n_e,
-        "norm_ge_perp": scale * n_p,
+        "cos": re / (rr.sqrt() * ee.sqrt()).clamp_min(eps),
+        "norm_gr": rr.sqrt(),
+        "norm_ge": ee.sqrt(),
+        "norm_ge_perp": scale * n_p_euc,
         "rescaled": (n_p > n_r).double(),
     }
     return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
+
+
+def _adam_moments(opt: torch.optim.Adam, params):
+    """Flat ``exp_avg``, ``exp_avg_sq`` and the step count of a single-group Adam (zeros before its first step)."""
+    st = [opt.state.get(p, {}) for p in params]
+    m = torch.cat([s["exp_avg"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
+    v = torch.cat([s["exp_avg_sq"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
+    step = st[0]["step"].to(torch.float64) if st[0] else torch.zeros((), dtype=torch.float64, device=m.device)
+    return m, v, step  # float64 step: beta ** t in float32 would be off by ~1e-7, visible in 1 - beta2 ** t
+
+
+def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tensor:
+    """Diagonal ``P = 1 / (sqrt(v_hat) + eps)`` of Adam's next step, with ``v`` as a step on g_R alone leaves it.
+
+    Adam applies ``-lr m_hat / (sqrt(v_hat) + eps)``: the new gradient's own share of the step
+    is ``-lr (1 - beta1) / (1 - beta1^t) * P g``. Taking ``v`` after g_R (not after the final
+    update, which depends on P) leaves only the ``(1 - beta2)`` share of ``g_E_perp`` in ``v``
+    out of the metric, a second-order effect once ``v`` has history.
+    """
+    g = opt.param_groups[0]
+    beta2, eps = g["betas"][1], g["eps"]
+    _, v, step = _adam_moments(opt, params)
+    v_hat = (beta2 * v + (1 - beta2) * g_r * g_r) / (1 - beta2 ** (step + 1))
+    return 1.0 / (v_hat.sqrt() + eps)
+
+
+def adam_step(opt: torch.optim.Adam, params, grad: torch.Tensor) -> torch.Tensor:
+    """The flat parameter change Adam's next ``step()`` would apply for ``grad`` (nothing is applied)."""
+    g = opt.param_groups[0]
+    (beta1, beta2), eps, lr = g["betas"], g["eps"], g["lr"]
+    m, v, step = _adam_moments(opt, params)
+    t = step + 1
+    m = beta1 * m + (1 - beta1) * grad
+    v = beta2 * v + (1 - beta2) * grad * grad
+    return -lr * (m / (1 - beta1 ** t)) / ((v / (1 - beta2 ** t)).sqrt() + eps)
+
+
+def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, eps: float = 1e-30) -> dict:
+    """What the optimiser actually does with ``update``: first-order effects of its applied step.
+
+    The energy part of the step is ``d_E = step(update) - step(g_R)`` from the same Adam state
+    (momentum common to both cancels). ``dLR_energy = g_R . d_E`` and ``dLE_energy = g_E . d_E``
+    are the first-order changes of L_R and L_E it causes; ``dLR_task = g_R . step(g_R)`` is the
+    task step's own (negative) change of L_R, the scale to read them against. The shares:
+    ``energy_raises_LE`` (``dLE_energy > 0``: the energy step does not descend L_E) and
+    ``energy_moves_LR`` (``|dLR_energy| > 0.1 |dLR_task|``). Gradient parts (from
+    ``actor_gradients(parts=...)``): ``norm_ge_entropy`` = ||alpha grad log pi||,
+    ``norm_ge_critic`` = ||c grad Q_e||, ``cos_ge_parts`` their cosine.
+    """
+    d = lambda x, y: (x.double() @ y.double())  # noqa: E731
+    d_task = adam_step(opt, params, g_r)
+    d_e = adam_step(opt, params, update) - d_task
+    dlr_e, dle_e, dlr_t = d(g_r, d_e), d(g_e, d_e), d(g_r, d_task)
+    h, c = parts["entropy"], parts["energy_critic"]
+    nh, nc = d(h, h).sqrt(), d(c, c).sqrt()
+    out = {
+        "step_dLR_task": dlr_t, "step_dLR_energy": dlr_e, "step_dLE_energy": dle_e,
+        "step_cos_gr_denergy": dlr_e / (d(g_r, g_r).sqrt() * d(d_e, d_e).sqrt()).clamp_min(eps),
+        "step_energy_raises_LE": (dle_e > 0).double(),
+        "step_energy_moves_LR": (dlr_e.abs() > 0.1 * dlr_t.abs()).double(),
+        "norm_ge_entropy": nh, "norm_ge_critic": nc, "cos_ge_parts": d(h, c) / (nh * nc).clamp_min(eps),
+    }
+    return {k: v.float() for k, v in out.items()}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -377,6 +472,12 @@ def validate(args: Args) -> None:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0 or args.alpha < 0:
         fail("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha >= 0")
+    if args.autotune and args.alpha <= 0:
+        fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
+    if not (np.isfinite(args.energy_weight) and args.energy_weight > 0):
+        fail(f"--energy-weight must be a positive number, got {args.energy_weight}")
+    if args.diag_every < 0:
+        fail(f"--diag-every must be >= 0, got {args.diag_every}")
     if args.small_control and not args.env.startswith("h1-"):
         fail("--small-control applies to the h1-* tasks only")
 
@@ -388,7 +489,8 @@ def env_options(args: Args) -> dict:
 def make_env(args: Args, seed: int):
     import envs
 
-    return envs.make_env(args.env, seed=seed, energy=args.energy, **env_options(args))
+    weights = None if args.energy_weight == 1.0 else args.energy_weight
+    return envs.make_env(args.env, seed=seed, energy=args.energy, energy_weights=weights, **env_options(args))
 
 
 def checkpoint_path(path: str) -> str:
@@ -433,37 +535,71 @@ def load_policy(ckpt: dict, device="cpu"):
     return policy
 
 
-def evaluate(actor: Actor, stats, args: Args, device) -> dict:
-    """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time)."""
+def evaluate(actor: Actor, stats, args: Args, device, qf: Critics | None = None, energy_scale=None) -> dict:
+    """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time).
+
+    With ``qf`` and ``energy_scale``, also the energy critic's bias: ``Q_e(s_t, a_t)`` at the
+    evaluated states and actions against the Monte-Carlo discounted energy ``sum_k gamma^k
+    e_{t+k}`` of the same episode, over the steps whose discounted tail beyond a time-limit
+    truncation weighs < 1e-3 (all steps of a terminated episode). The critic's targets
+    follow the stochastic policy, so part of the gap is the policy's noise, not critic error.
+    """
     env = make_env(args, seed=args.seed + 100_000)
     rets, energies, lengths = [], [], []
+    q_pred = q_mc = 0.0
+    n_q = 0
+    horizon = int(np.ceil(np.log(1e-3) / np.log(args.gamma))) if 0 < args.gamma < 1 else 0
     for ep in range(args.eval_episodes):
         obs, _ = env.reset(seed=args.seed + 100_000 + ep)
+        xs, acts, es = [], [], []
         while True:
             with torch.no_grad():
-                a = actor.act(normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats))[0]
+                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats)
+                a = actor.act(x)[0]
             obs, _, term, trunc, info = env.step(a.cpu().numpy())
+            xs.append(x[0]); acts.append(a); es.append(info["energy"])
             if term or trunc:
                 ep_info = info["episode"]
                 rets.append(ep_info["r"]); energies.append(ep_info["e"]); lengths.append(ep_info["l"])
                 break
+        n_valid = len(es) if term else max(len(es) - horizon, 0)
+        if qf is not None and energy_scale is not None and n_valid > 0:
+            g = np.zeros(len(es))
+            acc = 0.0
+            for t in range(len(es) - 1, -1, -1):
+                acc = es[t] + args.gamma * acc
+                g[t] = acc
+            with torch.no_grad():
+                q = qf(torch.stack(xs[:n_valid]), torch.stack(acts[:n_valid]))
+                qe = energy_scale * torch.max(q[2], q[3])
+            q_pred += float(qe.sum()); q_mc += float(g[:n_valid].sum()); n_q += n_valid
     env.close()
-    return {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
-            "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths))}
+    out = {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
+           "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths))}
+    if n_q:
+        out.update(qe_pred=q_pred / n_q, qe_mc=q_mc / n_q, qe_bias=(q_pred - q_mc) / n_q,
+                   qe_rel_bias=(q_pred - q_mc) / max(abs(q_mc), 1e-12))
+    return out
 
 
-def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha: float, energy_scale: float, params):
+def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energy_scale, params,
+                    energy_loss: str = "paper", energy_units: str = "raw", parts: dict | None = None):
     """Exact flat ``g_R = grad L_R`` and ``g_E = grad L_E`` from one actor forward pass.
 
     One sampled action ``a`` and one ``log pi``. The critics see two detached copies
     of ``a`` (task members get ``a_r``, energy members ``a_e``), so ONE backward
     through the critic ensemble yields ``dQ_r/da`` and ``dQ_e/da`` separately; the
     chain rule then needs only two vector-Jacobian products through the (small)
-    actor, ``g_R = J^T [-dQ_r/da, alpha] / B`` and ``g_E = J^T [s dQ_e/da, alpha] / B``,
-    taken together as one batched backward (``is_grads_batched``).
+    actor, ``g_R = J^T [-dQ_r/da, alpha] / B`` and ``g_E = J^T [c dQ_e/da, k alpha] / B``
+    (``c = s`` for raw units, 1 for normalised; ``k = 1`` for the paper's L_E, 0 for
+    ``critic``), taken together as one batched backward (``is_grads_batched``).
     scripts/bench_update.py measures this against two full backward passes and
     batched gradients of the two losses (all exact; this one is the fastest);
     tests check it equals autograd on L_R and L_E directly.
+
+    ``parts`` (a dict, diagnostics only): filled with the three separate products
+    ``task_critic`` (-grad Q_r), ``energy_critic`` (c grad Q_e) and ``entropy``
+    (alpha grad log pi), one third more work; g_R and g_E are then their sums.
     """
     a, logp = actor.sample(n_obs)
     a_r = a.detach().requires_grad_(True)
@@ -472,14 +608,26 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha: float
     q_r, q_e = torch.min(q[0], q[1]), torch.max(q[2], q[3])
     dq_r, dq_e = torch.autograd.grad(q_r.sum() + q_e.sum(), [a_r, a_e])
     b = n_obs.shape[0]
-    d_a = torch.stack([-dq_r / b, energy_scale * dq_e / b])
-    d_logp = torch.full((2, b), alpha / b, dtype=logp.dtype, device=logp.device)
+    c = energy_scale if energy_units == "raw" else 1.0
+    k = 1.0 if energy_loss == "paper" else 0.0
+    ent = torch.ones_like(logp) * (alpha / b)  # alpha may be a float or a 0-d tensor
+    if parts is None:
+        d_a = torch.stack([-dq_r / b, c * dq_e / b])
+        d_logp = torch.stack([ent, k * ent])
+    else:
+        d_a = torch.stack([-dq_r / b, c * dq_e / b, torch.zeros_like(dq_r)])
+        d_logp = torch.stack([torch.zeros_like(ent), torch.zeros_like(ent), ent])
     grads = torch.autograd.grad([a, logp], params, grad_outputs=[d_a, d_logp], is_grads_batched=True)
-    flat = torch.cat([g.reshape(2, -1) for g in grads], 1)
+    flat = torch.cat([g.reshape(d_a.shape[0], -1) for g in grads], 1)
+    if parts is None:
+        g_r, g_e = flat[0], flat[1]
+    else:
+        parts.update(task_critic=flat[0], energy_critic=flat[1], entropy=flat[2])
+        g_r, g_e = flat[0] + flat[2], flat[1] + k * flat[2]
     with torch.no_grad():
         loss_r = (alpha * logp - q_r).mean()
-        loss_e = (alpha * logp + energy_scale * q_e).mean()
-    return flat[0], flat[1], loss_r, loss_e, logp.detach()
+        loss_e = (k * alpha * logp + c * q_e).mean()
+    return g_r, g_e, loss_r, loss_e, logp.detach()
 
 
 def assign_flat_grad(params, flat: torch.Tensor) -> None:
@@ -528,7 +676,7 @@ def main(args: Args) -> None:
     log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
                              requires_grad=True)
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    alpha = float(log_alpha.exp()) if args.autotune else args.alpha
+    alpha = float(log_alpha.detach().exp()) if args.autotune else args.alpha
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
@@ -543,7 +691,7 @@ def main(args: Args) -> None:
         a_optimizer.load_state_dict(c["a_optimizer"])
         with torch.no_grad():
             log_alpha.copy_(c["log_alpha"])
-        alpha = float(log_alpha.exp()) if args.autotune else args.alpha
+        alpha = float(log_alpha.detach().exp()) if args.autotune else args.alpha
         obs_rms.load_state_dict(c["obs_rms"])
         if c.get("buffer") is None:
             print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
@@ -607,10 +755,15 @@ def main(args: Args) -> None:
         q_optimizer.step()
         return n_obs, per_member.detach(), q.detach().mean(1)
 
-    def update_actor(n_obs):
+    def update_actor(n_obs, diagnose: bool):
         """PEGrad: g_R and g_E from one forward pass, projected, handed to Adam."""
-        g_r, g_e, loss_r, loss_e, logp = actor_gradients(actor, qf, n_obs, alpha, energy_scale, actor_params)
-        update, st = pegrad_project(g_r, g_e)
+        parts = {} if diagnose else None
+        g_r, g_e, loss_r, loss_e, logp = actor_gradients(actor, qf, n_obs, alpha, energy_scale, actor_params,
+                                                         args.energy_loss, args.energy_units, parts)
+        precond = adam_precond(actor_optimizer, actor_params, g_r) if args.projection == "adam" else None
+        update, st = pegrad_project(g_r, g_e, precond)
+        if diagnose:
+            st.update(step_diagnostics(actor_optimizer, actor_params, g_r, g_e, update, parts))
         assign_flat_grad(actor_params, update)
         actor_optimizer.step()
         return loss_r, loss_e, logp, st
@@ -650,8 +803,9 @@ def main(args: Args) -> None:
             stats = obs_rms.torch_stats(device)
             n_obs, q_losses, q_vals = update_critics(stats)
             if global_step % args.policy_frequency == 0:
+                diagnose = bool(args.diag_every) and global_step % args.diag_every == 0
                 for _ in range(args.policy_frequency):
-                    loss_r, loss_e, logp, st = update_actor(n_obs)
+                    loss_r, loss_e, logp, st = update_actor(n_obs, diagnose)
                     for k, v in st.items():
                         accumulate(k, v)
                     if args.autotune:
@@ -659,7 +813,7 @@ def main(args: Args) -> None:
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
-                        alpha = float(log_alpha.exp())
+                        alpha = float(log_alpha.detach().exp())
             if global_step % args.target_network_frequency == 0:
                 with torch.no_grad():
                     for p, tp in zip(qf.parameters(), qf_target.parameters()):
@@ -686,7 +840,7 @@ def main(args: Args) -> None:
             print(f"step={step} return={last_ep.get('r', float('nan')):.2f} "
                   f"energy/step={last_ep.get('e_mean', float('nan')):.3f} SPS={sps}", flush=True)
         if (args.eval_every and step % args.eval_every == 0) or step == args.total_timesteps:
-            ev = evaluate(actor, obs_rms.torch_stats(device), args, device)
+            ev = evaluate(actor, obs_rms.torch_stats(device), args, device, qf, energy_scale)
             for k, v in ev.items():
                 writer.add_scalar(f"eval/{k}", v, step)
             print(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}", flush=True)

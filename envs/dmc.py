@@ -71,7 +71,8 @@ class DMCEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, aspec.shape, np.float32)
 
-        self.meter = EnergyMeter(self._physics.model.nu, energy, energy_weights)
+        m_ = self._physics.model
+        self.meter = EnergyMeter(m_.nu, energy, energy_weights, gear=np.array(m_.actuator_gear[:, 0]))
         self.render_mode = render_mode
         self._render_size = render_size
         self._camera_id = camera_id

@@ -566,7 +566,7 @@ class _SaWTask:
             (height < MIN_BASE_HEIGHT)
         truncated = (self.episode_step >= MAX_EPISODE_STEPS) & ~terminated
 
-        energy = e_abs if self.energy_mode == "abs_torque" else e_mech
+        energy = e_mech if self.energy_mode == "mech_power" else e_abs  # gear 1: abs_torque == abs_actuator_force
         self.ep_return += reward
         self.ep_energy += energy
         amp = self.amp_obs()
@@ -583,7 +583,8 @@ class _SaWTask:
 
         info = {
             "reward_terms": terms,
-            "energy": energy, "energy_abs_torque": e_abs, "energy_mech_power": e_mech,
+            "energy": energy, "energy_abs_torque": e_abs, "energy_abs_actuator_force": e_abs,
+            "energy_mech_power": e_mech,
             "amp_obs": amp, "command": self.commands.copy(), "torque_sq": tau_sq,
             "base_contact": base_contact,
         }

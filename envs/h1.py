@@ -246,7 +246,7 @@ class H1Env(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (NU,), np.float32)
 
-        self.meter = EnergyMeter(NU, energy, energy_weights)
+        self.meter = EnergyMeter(NU, energy, energy_weights, gear=m.actuator_gear[:, 0].copy())
         self.render_mode = render_mode
         self._render_size = tuple(render_size)
         self._camera = camera

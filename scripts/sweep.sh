@@ -13,10 +13,13 @@
 #       --torque-penalties LIST  --torque-penalty values of ppo-penalty  (default 0,0.0002)
 #   -s, --seeds LIST        seeds, e.g. 1,2,3 or 1-3                      (default 1,2,3)
 #       --total-timesteps N passed to every run as --total-timesteps N
+#       --variant "NAME SCRIPT [ARGS...]"  define a method NAME = SCRIPT (sac_pegrad.py, sac_pcgrad.py,
+#                           sac_lambda.py or ppo_pegrad_go2.py) with ARGS, usable in --methods and
+#                           run in ROOT/TASK/NAME/seedS (repeatable; in a config: one "variant =" line each)
 #   -c, --config FILE       "key = value" lines with the long option names (tasks, methods, lams,
 #                           torque_penalties, seeds, total_timesteps, root, jobs, python, script_dir,
-#                           extra, base_args, and the slurm_* options below); options on the command
-#                           line win over the file
+#                           extra, base_args, variant, and the slurm_* options below); options on the
+#                           command line win over the file
 # Where
 #   -r, --root DIR          sweep root; run dirs are ROOT/TASK/METHOD/seedN   (default runs/sweep)
 #       --python PY         interpreter                     (default $PYTHON, else python3)
@@ -70,6 +73,7 @@ usage() { sed -n '2,/^set -uo/p' "$SWEEP_SH" | sed -e '$d' -e 's/^# \{0,1\}//'; 
 declare -A OPT=()          # option name (config key spelling) -> value
 EXTRA=()                   # args after --
 SBATCH_ARGS=()
+VARIANT_SPECS=()           # "NAME SCRIPT ARGS..." of --variant / config "variant =" lines
 MODE=run                   # run | dry | list | slurm | exec
 EXEC_LIST="" EXEC_INDEX=""
 NO_SUBMIT=0
@@ -83,6 +87,7 @@ while [[ $# -gt 0 ]]; do
     -l|--lams) need "$@"; OPT[lams]="$2"; shift 2 ;;
     --torque-penalties) need "$@"; OPT[torque_penalties]="$2"; shift 2 ;;
     -s|--seeds) need "$@"; OPT[seeds]="$2"; shift 2 ;;
+    --variant) need "$@"; VARIANT_SPECS+=("$2"); shift 2 ;;
     --total-timesteps) need "$@"; OPT[total_timesteps]="$2"; shift 2 ;;
     -c|--config) need "$@"; CONFIG="$2"; shift 2 ;;
     -r|--root) need "$@"; OPT[root]="$2"; shift 2 ;;
@@ -115,7 +120,7 @@ split_words() {  # split_words STRING -> WORDS array
 CFG_EXTRA=() BASE_ARGS=()
 if [[ -n "$CONFIG" ]]; then
   [[ -f "$CONFIG" ]] || die "config file '$CONFIG' not found"
-  valid_keys=" tasks methods lams torque_penalties seeds total_timesteps root jobs python script_dir extra base_args slurm_partition slurm_time slurm_cpus_per_task slurm_mem slurm_gres slurm_account slurm_max_parallel slurm_sbatch_args "
+  valid_keys=" tasks methods lams torque_penalties seeds total_timesteps root jobs python script_dir extra base_args variant slurm_partition slurm_time slurm_cpus_per_task slurm_mem slurm_gres slurm_account slurm_max_parallel slurm_sbatch_args "
   n=0
   while IFS= read -r line || [[ -n "$line" ]]; do
     n=$((n + 1))
@@ -128,12 +133,28 @@ if [[ -n "$CONFIG" ]]; then
     case "$key" in
       extra) split_words "$val"; CFG_EXTRA+=("${WORDS[@]}") ;;
       base_args) split_words "$val"; BASE_ARGS+=("${WORDS[@]}") ;;
+      variant) VARIANT_SPECS+=("$val") ;;
       slurm_sbatch_args) split_words "$val"; SBATCH_ARGS=("${WORDS[@]}" "${SBATCH_ARGS[@]}") ;;
       *) [[ -v "OPT[$key]" ]] || OPT[$key]="$val" ;;
     esac
   done <"$CONFIG"
 fi
 EXTRA=("${CFG_EXTRA[@]}" "${EXTRA[@]}")
+
+# named variants: NAME -> "script|args joined by \x1f"
+declare -A VARIANT=()
+VARIANT_SCRIPTS=" sac_pegrad.py sac_pcgrad.py sac_lambda.py ppo_pegrad_go2.py "
+for spec in "${VARIANT_SPECS[@]}"; do
+  split_words "$spec"
+  (( ${#WORDS[@]} >= 2 )) || die "bad variant '$spec' (expected: NAME SCRIPT [ARGS...])"
+  vname="${WORDS[0]}" vscript="${WORDS[1]}"
+  [[ "$vname" =~ ^[A-Za-z0-9][A-Za-z0-9._-]*$ ]] || die "bad variant name '$vname' (letters, digits, '.', '_', '-')"
+  [[ " $METHODS_VALID sac ppo " != *" $vname "* ]] || die "variant name '$vname' is a built-in method; choose another"
+  [[ "$VARIANT_SCRIPTS" == *" $vscript "* ]] || die "variant '$vname': unknown script '$vscript'; valid choices:${VARIANT_SCRIPTS% }"
+  [[ -z "${VARIANT[$vname]:-}" ]] || die "variant '$vname' is defined twice"
+  vargs=""; for w in "${WORDS[@]:2}"; do vargs+="${vargs:+$'\x1f'}$w"; done
+  VARIANT[$vname]="$vscript|$vargs"
+done
 
 TASKS_RAW="${OPT[tasks]:-}"
 METHODS_RAW="${OPT[methods]:-}"
@@ -169,8 +190,8 @@ expand_runs() {
     [[ -z "$m" ]] && continue
     g="METHOD_GROUP_${m//-/_}"
     if [[ "$m" =~ ^[a-z0-9-]+$ && -v "$g" ]]; then IFS=',' read -ra grp <<<"${!g}"; methods+=("${grp[@]}")
-    elif [[ " $METHODS_VALID " == *" $m "* ]]; then methods+=("$m")
-    else die "unknown method '$m'; valid choices: ${METHODS_VALID// /, } (groups: sac, ppo)"; fi
+    elif [[ " $METHODS_VALID " == *" $m "* || -n "${VARIANT[$m]:-}" ]]; then methods+=("$m")
+    else die "unknown method '$m'; valid choices: ${METHODS_VALID// /, } (groups: sac, ppo)${VARIANT[*]:+, or a --variant: ${!VARIANT[*]}}"; fi
   done
   csv "$LAMS_RAW"; for v in "${CSV[@]}"; do is_number "$v" || die "bad lambda '$v' (a number >= 0)"; lams+=("$v"); done
   csv "$TP_RAW"; for v in "${CSV[@]}"; do is_number "$v" || die "bad torque penalty '$v' (a number >= 0)"; tps+=("$v"); done
@@ -208,14 +229,16 @@ expand_runs() {
         ppo-pegrad-chain) variants=("ppo-pegrad-chain|ppo_pegrad_go2.py|--method"$'\x1f'"pegrad-chain") ;;
         ppo-lambda) for v in "${lams[@]}"; do variants+=("ppo-lambda-$v|ppo_pegrad_go2.py|--method"$'\x1f'"lambda"$'\x1f'"--lam"$'\x1f'"$v"); done ;;
         ppo-penalty) for v in "${tps[@]}"; do variants+=("ppo-penalty-$v|ppo_pegrad_go2.py|--method"$'\x1f'"penalty"$'\x1f'"--torque-penalty"$'\x1f'"$v"); done ;;
+        *) variants=("$m|${VARIANT[$m]}") ;;
       esac
-      if [[ "$m" == ppo-* && "$t" != go2-* ]]; then continue; fi
+      is_ppo=0; [[ "${variants[0]}" == *"|ppo_pegrad_go2.py|"* ]] && is_ppo=1
+      if (( is_ppo )) && [[ "$t" != go2-* ]]; then continue; fi
       for spec in "${variants[@]}"; do
         tag="${spec%%|*}"; spec="${spec#*|}"; script="${spec%%|*}"; spec="${spec#*|}"
         margs=(); [[ -n "$spec" ]] && IFS=$'\x1f' read -ra margs <<<"$spec"
         for s in "${seeds[@]}"; do
           local cmd=("$PY" "$SCRIPT_DIR/$script")
-          [[ "$m" != ppo-* ]] && cmd+=(--env "$t")
+          (( is_ppo )) || cmd+=(--env "$t")
           cmd+=(--seed "$s" --exp-name "$tag" "${margs[@]}")
           [[ -n "$TOTAL" ]] && cmd+=(--total-timesteps "$TOTAL")
           cmd+=("${EXTRA[@]}")

@@ -79,25 +79,34 @@ def test_energy_matches_independent_computation(env_id):
         obs, reward, term, trunc, info = env.step(a)
         ctrl = low + (a.astype(np.float64) + 1.0) / 2.0 * (high - low)
         raw.task.before_step(ctrl, raw.physics)
-        abs_sum = mech_sum = 0.0
+        abs_sum = torque_sum = mech_sum = 0.0
         for _ in range(n_sub):
             f, v = expected_force_velocity(raw.physics)
             abs_sum += np.abs(f).sum()
+            torque_sum += np.abs(gears * f).sum()  # the generalised force at the joint / tendon
             mech_sum += np.abs(f * v).sum()
             raw.physics.step(1)
         raw.task.after_step(raw.physics)
-        assert info["energy_abs_torque"] == pytest.approx(abs_sum / n_sub, rel=1e-9, abs=1e-9)
+        assert info["energy_abs_actuator_force"] == pytest.approx(abs_sum / n_sub, rel=1e-9, abs=1e-9)
+        assert info["energy_abs_torque"] == pytest.approx(torque_sum / n_sub, rel=1e-9, abs=1e-9)
         assert info["energy_mech_power"] == pytest.approx(mech_sum / n_sub, rel=1e-9, abs=1e-9)
         assert info["energy"] == info["energy_abs_torque"]
+        if env_id == "cheetah-run":  # gears != 1: the two torque modes differ by the gear
+            assert info["energy_abs_torque"] != pytest.approx(info["energy_abs_actuator_force"], rel=1e-3)
+        else:  # dog, quadruped: gear 1, the modes are the same number (no paper number moves)
+            assert info["energy_abs_torque"] == info["energy_abs_actuator_force"]
         # the wrapper's dynamics are dm_control's own (ctrl mapped by an algebraically equal formula)
         raw_obs = np.concatenate([np.asarray(x, np.float32).ravel()
                                   for x in raw.task.get_observation(raw.physics).values()])
         np.testing.assert_allclose(obs, raw_obs, rtol=1e-5, atol=1e-5)
         assert reward == pytest.approx(float(raw.task.get_reward(raw.physics)), rel=1e-9, abs=1e-12)
-    # joint torque differs from the actuator force where gear != 1: energy must not use it
+    # the physical torque is what MuJoCo applies at the joints: for cheetah's hinge actuators
+    # (one joint each) gear * actuator_force equals qfrc_actuator at the actuated dofs
     if env_id == "cheetah-run":
-        joint_torque = np.abs(base.physics.data.qfrc_actuator).sum()
-        assert not np.isclose(joint_torque, np.abs(base.physics.data.actuator_force).sum())
+        d, m = base.physics.data, base.physics.model
+        dofs = m.jnt_dofadr[m.actuator_trnid[:, 0]]
+        np.testing.assert_allclose(gears * d.actuator_force, d.qfrc_actuator[dofs], rtol=1e-9, atol=1e-9)
+        assert not np.isclose(np.abs(d.qfrc_actuator).sum(), np.abs(d.actuator_force).sum())
 
 
 def test_mech_power_mode_and_weights():
@@ -110,7 +119,9 @@ def test_mech_power_mode_and_weights():
     _, _, _, _, i2 = e2.step(a)
     assert i1["energy"] == i1["energy_mech_power"] != i1["energy_abs_torque"]
     f = np.abs(e2.unwrapped.physics.data.actuator_force)  # cheetah: 1 substep, force is that step's
-    assert i2["energy"] == pytest.approx(float(f @ w))
+    gear = e2.unwrapped.physics.model.actuator_gear[:, 0]
+    assert i2["energy"] == pytest.approx(float((gear * f) @ w))
+    assert i2["energy_abs_actuator_force"] == pytest.approx(float(f @ w))
     assert i2["energy"] != pytest.approx(i1["energy_abs_torque"])
 
 
@@ -122,6 +133,14 @@ def test_energy_meter_averages_substeps():
     assert out["energy_abs_torque"] == pytest.approx(((1 + 2) + 3) / 2)
     assert out["energy_mech_power"] == pytest.approx((2 + 3) / 2)
     assert m.read()["energy"] == 0.0  # reset after read
+    g = EnergyMeter(2, "abs_torque", [1.0, 2.0], gear=[3.0, -0.5])
+    g.add(np.array([1.0, -1.0]), np.array([2.0, 0.0]))
+    out = g.read()
+    assert out["energy_abs_torque"] == pytest.approx(3 * 1 + 2 * 0.5 * 1)
+    assert out["energy_abs_actuator_force"] == pytest.approx(1 + 2 * 1)
+    af = EnergyMeter(2, "abs_actuator_force", gear=[3.0, 1.0])
+    af.add(np.array([1.0, -1.0]), np.array([0.0, 0.0]))
+    assert af.read()["energy"] == pytest.approx(2.0)
 
 
 @pytest.mark.parametrize("env_id,dims", sorted(PAPER_DMC.items()))
@@ -202,7 +221,7 @@ def test_bad_inputs_are_clear():
         envs.make_env("dog-sprint")
     with pytest.raises(envs.EnvError, match="valid choices"):
         envs.make_env(3)
-    with pytest.raises(ValueError, match="unknown energy mode 'torque'; valid choices: abs_torque, mech_power"):
+    with pytest.raises(ValueError, match="unknown energy mode 'torque'; valid choices: abs_torque, abs_actuator_force, mech_power"):
         envs.make_env("dog-run", energy="torque")
     with pytest.raises(ValueError, match="has 2 entries but the model has 38 actuators"):
         envs.make_env("dog-run", energy_weights=[1.0, 2.0])

@@ -99,9 +99,11 @@ def test_energy_is_meter_of_applied_pd_torques():
         meter.add(go2.to_actuator_order(tau), go2.to_actuator_order(vel))
     ref = meter.read()
     _, _, _, _, info = env.step(a)
-    for k in ("energy", "energy_abs_torque", "energy_mech_power"):
+    for k in ("energy", "energy_abs_torque", "energy_abs_actuator_force", "energy_mech_power"):
         assert info[k] == pytest.approx(ref[k], rel=1e-9)
     assert info["energy"] == info["energy_mech_power"] != info["energy_abs_torque"]
+    assert np.all(m.actuator_gear[:, 0] == 1.0)  # Go2: gear 1, torque == actuator force
+    assert info["energy_abs_torque"] == info["energy_abs_actuator_force"]
 
 
 # ------------------------------------------------------------------ task

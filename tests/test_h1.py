@@ -121,6 +121,8 @@ def test_action_maps_to_torque_and_energy():
     # constant torque inside the step: the substep average is sum |tau|
     assert info["energy"] == pytest.approx(np.abs(tau).sum(), rel=1e-12)
     assert info["energy_abs_torque"] == info["energy"]
+    assert np.all(env.model.actuator_gear[:, 0] == 1.0)  # H1: gear 1, torque == actuator force
+    assert info["energy_abs_actuator_force"] == info["energy_abs_torque"]
     w = np.arange(1.0, 20.0)
     envw = h1.make("stand", seed=0, energy="mech_power", energy_weights=w)
     envw.reset()

@@ -337,7 +337,7 @@ def test_resume_continues_exactly(tmp_path):
     (["--lam", "-0.5"], "--lam must be"),
     (["--torque-penalty", "-1"], "--torque-penalty must be"),
     (["--num-envs", "0"], "--num-envs must be"),
-    (["--energy", "joules"], "abs_torque, mech_power"),
+    (["--energy", "joules"], "abs_torque, abs_actuator_force, mech_power"),
     (["--num-envs", "6", "--num-steps", "1", "--num-minibatches", "4"], "divisible"),
 ])
 def test_bad_cli_in_process(argv, needle):

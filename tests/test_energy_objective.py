@@ -1,0 +1,169 @@
+"""The energy objective's options (issue 10): each --energy-loss is the gradient of its loss, the
+Adam-preconditioned projection survives the optimiser (the plain one does not), and the modes
+that claim unit invariance have it (the paper's raw form is shown not to)."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+import sac_pcgrad
+import sac_pegrad
+
+MODULES = {"pegrad": (sac_pegrad, sac_pegrad.pegrad_project), "pcgrad": (sac_pcgrad, sac_pcgrad.pcgrad_project)}
+
+
+def real_minibatch(n=128, seed=0):
+    env = envs.make_env("cheetah-run", seed=seed)
+    obs, _ = env.reset()
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        out.append(obs)
+        obs, *_ = env.step(rng.uniform(-1, 1, 6).astype(np.float32))
+    x = np.array(out)
+    return torch.as_tensor((x - x.mean(0)) / (x.std(0) + 1e-8), dtype=torch.float64)
+
+
+def agent(module, arch="mlp", seed=0):
+    torch.manual_seed(seed)
+    args = module.Args(arch=arch, hidden_dim=32)
+    return module.Actor(17, 6, args).double(), module.Critics(17, 6, args).double()
+
+
+def flat_grad(loss, params):
+    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params, retain_graph=True)])
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+@pytest.mark.parametrize("energy_loss", ["paper", "critic"])
+@pytest.mark.parametrize("energy_units", ["raw", "normalised"])
+def test_energy_gradient_is_autograd_of_its_loss(name, energy_loss, energy_units):
+    module, _ = MODULES[name]
+    actor, qf = agent(module, "simba")
+    x, params = real_minibatch(), list(actor.parameters())
+    alpha, s = 0.2, 3.7
+    torch.manual_seed(1)
+    g_r, g_e, loss_r, loss_e, _ = module.actor_gradients(actor, qf, x, alpha, s, params, energy_loss, energy_units)
+    torch.manual_seed(1)
+    parts = {}
+    g_r2, g_e2, *_ = module.actor_gradients(actor, qf, x, alpha, s, params, energy_loss, energy_units, parts)
+    torch.manual_seed(1)  # the same sampled action
+    a, logp = actor.sample(x)
+    q = qf(x, a)
+    c = s if energy_units == "raw" else 1.0
+    l_e = c * torch.max(q[2], q[3]).mean() + (alpha * logp.mean() if energy_loss == "paper" else 0.0)
+    l_r = (alpha * logp - torch.min(q[0], q[1])).mean()
+    d_e, d_r = flat_grad(l_e, params), flat_grad(l_r, params)
+    torch.testing.assert_close(g_e, d_e, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(g_r, d_r, rtol=1e-10, atol=1e-12)
+    assert float(loss_e) == pytest.approx(float(l_e)) and float(loss_r) == pytest.approx(float(l_r))
+    # the diagnostic split: same gradients, and parts that are the three separate products
+    torch.testing.assert_close(g_e2, d_e, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(g_r2, d_r, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(parts["entropy"], flat_grad(alpha * logp.mean(), params), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(parts["energy_critic"], flat_grad(c * torch.max(q[2], q[3]).mean(), params),
+                               rtol=1e-10, atol=1e-12)
+    if energy_loss == "critic":  # no entropy term in L_E: a different gradient from the paper's
+        assert float((d_e - parts["entropy"]).norm()) > 0 and float(parts["entropy"].norm()) > 1e-6
+
+
+def _warmed(module, project, x, steps=500, projection="plain"):
+    """An actor and its Adam after ``steps`` real updates. Adam's second moments then have history:
+    the new gradient's weight in v_hat, (1 - beta2) / (1 - beta2^t), is 0.25 % at t = 500 (3 % at
+    t = 30), and that weight bounds what the preconditioned projection leaves out of its metric."""
+    actor, qf = agent(module)
+    params = list(actor.parameters())
+    opt = torch.optim.Adam(params, lr=3e-4)
+    for i in range(steps):
+        torch.manual_seed(100 + i)
+        g_r, g_e, *_ = module.actor_gradients(actor, qf, x, 0.2, 3.7, params)
+        pre = module.adam_precond(opt, params, g_r) if projection == "adam" else None
+        module.assign_flat_grad(params, project(g_r, g_e, pre)[0])
+        opt.step()
+    return actor, qf, params, opt
+
+
+def _applied_step(opt, params, grad):
+    """What Adam's step() really does with ``grad`` (then state and parameters are put back)."""
+    theta0 = torch.nn.utils.parameters_to_vector(params).detach().clone()
+    saved = copy.deepcopy(opt.state_dict())
+    sac_pegrad.assign_flat_grad(params, grad.clone())
+    opt.step()
+    step = torch.nn.utils.parameters_to_vector(params).detach() - theta0
+    torch.nn.utils.vector_to_parameters(theta0, params)
+    opt.load_state_dict(saved)
+    return step
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_adam_preconditioned_projection_survives_the_optimiser(name):
+    """The energy part of the step Adam applies, d_E = step(update) - step(g_R), is orthogonal to g_R
+    (to first order) with --projection adam, and clearly not with the plain projection."""
+    module, project = MODULES[name]
+    x = real_minibatch(256)
+    actor, qf, params, opt = _warmed(module, project, x)
+    torch.manual_seed(7)
+    g_r, g_e, *_ = module.actor_gradients(actor, qf, x, 0.2, 3.7, params)
+    if name == "pcgrad":  # make it a conflict, so that PCGrad+ projects at all
+        g_e = g_e - 2.0 * (g_r @ g_e).abs() / (g_r @ g_r) * g_r
+    cosines = {}
+    for projection in ("plain", "adam"):
+        pre = module.adam_precond(opt, params, g_r) if projection == "adam" else None
+        update, stats = project(g_r, g_e, pre)
+        full, task = _applied_step(opt, params, update), _applied_step(opt, params, g_r)
+        # the diagnostic's model of the step is the step Adam takes
+        torch.testing.assert_close(module.adam_step(opt, params, update), full, rtol=1e-6, atol=1e-12)
+        d_e = full - task
+        cosines[projection] = float(g_r @ d_e / (g_r.norm() * d_e.norm()))
+        if projection == "plain":  # Euclidean orthogonality holds for the gradient handed over...
+            assert abs(float(g_r @ (update - g_r))) <= 1e-8 * float(g_r.norm() * (update - g_r).norm())
+    # ...but not for the step Adam applies (measured: plain ~0.027, adam ~0.0015; the adam residual
+    # is the new gradient's own share of v_hat, left out of the metric, see _warmed)
+    assert abs(cosines["plain"]) > 1e-2, cosines
+    assert abs(cosines["adam"]) < 5e-3 and abs(cosines["adam"]) < 0.1 * abs(cosines["plain"]), cosines
+
+
+def test_adam_precond_norm_cap_holds_in_the_metric():
+    g_r = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    g_e = torch.tensor([3.0, 40.0, -30.0], dtype=torch.float64)
+    p = torch.tensor([1.0, 0.01, 4.0], dtype=torch.float64)
+    update, st = sac_pegrad.pegrad_project(g_r, g_e, p)
+    perp = update - g_r
+    assert float(g_r @ (p * perp)) == pytest.approx(0.0, abs=1e-12)
+    assert float(perp @ (p * perp)) == pytest.approx(float(g_r @ (p * g_r)), rel=1e-12)  # capped to ||g_R||_P
+    assert float(st["rescaled"]) == 1.0
+    z = torch.zeros(3, dtype=torch.float64)
+    torch.testing.assert_close(sac_pegrad.pegrad_project(z, g_e, p)[0], z)  # g_R = 0: no energy step
+    torch.testing.assert_close(sac_pegrad.pegrad_project(g_r, z, p)[0], g_r)
+    assert torch.isfinite(sac_pegrad.pegrad_project(z, z, p)[0]).all()
+
+
+def _update(module, project, energy_scale, energy_loss, energy_units, projection, x, opt_state):
+    actor, qf, params, opt = opt_state
+    torch.manual_seed(11)
+    g_r, g_e, *_ = module.actor_gradients(actor, qf, x, 0.2, energy_scale, params, energy_loss, energy_units)
+    pre = module.adam_precond(opt, params, g_r) if projection == "adam" else None
+    return project(g_r, g_e, pre)[0]
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+@pytest.mark.parametrize("energy_loss", ["paper", "critic"])
+@pytest.mark.parametrize("projection", ["plain", "adam"])
+def test_unit_invariance(name, energy_loss, projection):
+    """Energies x1000 scale the warm-up energy scale s by 1000 and leave the critic's own targets
+    e/s (so the critic) unchanged. Normalised units then give the same update; the paper's raw
+    form does not (its direction depends on the energy's units through c / alpha)."""
+    module, project = MODULES[name]
+    x = real_minibatch(256)
+    state = _warmed(module, project, x, steps=10)
+    s = 3.7
+    for units in ("normalised", "raw"):
+        u1 = _update(module, project, s, energy_loss, units, projection, x, state)
+        u2 = _update(module, project, 1000.0 * s, energy_loss, units, projection, x, state)
+        if units == "normalised":
+            torch.testing.assert_close(u1, u2, rtol=1e-10, atol=1e-14)
+        elif energy_loss == "paper":  # claims nothing, and is shown to change
+            assert float((u1 - u2).norm()) > 1e-3 * float(u1.norm())
