@@ -205,6 +205,9 @@ def method_label(m: str) -> str:
         return "PEGrad (PPO)"
     if m == "ppo-pegrad-chain":
         return "PEGrad-chain (PPO)"
+    mm = re.match(r"^(pegrad|pcgrad)-(.+)$", m)  # named sweep variants (sweep.sh --variant)
+    if mm:
+        return f"{'PEGrad' if mm.group(1) == 'pegrad' else 'PCGrad+'} ({mm.group(2)})"
     return m
 
 
@@ -256,7 +259,8 @@ def style(m: str, methods: list[str]):
         return dict(color=cmap(f), marker="o", size=9)
     others = [x for x in order if x not in lam_methods and x not in ("pegrad", "pcgrad", "base")]
     cmap = matplotlib.colormaps["tab10"]
-    return dict(color=cmap(others.index(m) % 10 if m in others else 0), marker="D", size=8)
+    marker, size = {"pegrad-": ("*", 14), "pcgrad-": ("^", 10)}.get(m[:7], ("D", 8))  # variants keep their family's marker
+    return dict(color=cmap(others.index(m) % 10 if m in others else 0), marker=marker, size=size)
 
 
 # ----------------------------------------------------------------------------- drawing

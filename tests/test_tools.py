@@ -750,3 +750,39 @@ def test_tiny_real_ppo_sweep_and_evaluate(tmp_path):
         rows = list(reader)
     assert len(rows) == 1 and 1 <= int(rows[0]["length"]) <= 20 and float(rows[0]["energy_abs_torque_per_step"]) > 0
     assert json.loads((tmp_path / "res.json").read_text())["env_id"] == "go2-saw"
+
+
+# ============================================================================ sweep variants
+def test_sweep_named_variants_pin_their_flags(tmp_path):
+    """A config's 'variant =' lines and --variant define methods with their own args and dirs;
+    PPO variants pair with go2-* tasks only; the shipped fidelity config expands as documented."""
+    cfg = tmp_path / "v.conf"
+    cfg.write_text("tasks = cartpole-balance, go2-saw\nmethods = base, peg-a, ppo-x\nseeds = 1\n"
+                   "variant = peg-a sac_pegrad.py --energy-loss critic --projection adam\n"
+                   "variant = ppo-x ppo_pegrad_go2.py --method pegrad\n")
+    p = sh(["bash", SWEEP, "--list", "--config", cfg, "--root", tmp_path / "r", "--python", PY,
+            "--variant", "pcg-b sac_pcgrad.py --energy-units normalised", "--methods", "base,peg-a,ppo-x,pcg-b"])
+    rows = [ln.split("\t") for ln in p.stdout.splitlines()]
+    by_dir = {r[0].removeprefix(f"{tmp_path}/r/"): shlex.split(r[1]) for r in rows}
+    assert sorted(by_dir) == ["cartpole-balance/base/seed1", "cartpole-balance/pcg-b/seed1",
+                              "cartpole-balance/peg-a/seed1", "go2-saw/base/seed1", "go2-saw/pcg-b/seed1",
+                              "go2-saw/peg-a/seed1", "go2-saw/ppo-x/seed1"]
+    assert by_dir["cartpole-balance/peg-a/seed1"] == [
+        PY, f"{REPO}/sac_pegrad.py", "--env", "cartpole-balance", "--seed", "1", "--exp-name", "peg-a",
+        "--energy-loss", "critic", "--projection", "adam"]
+    assert by_dir["go2-saw/ppo-x/seed1"][1:] == [f"{REPO}/ppo_pegrad_go2.py", "--seed", "1", "--exp-name", "ppo-x",
+                                                 "--method", "pegrad"]
+    assert by_dir["go2-saw/pcg-b/seed1"][-2:] == ["--energy-units", "normalised"]
+    for spec, msg in [("pegrad sac_pegrad.py", "variant name 'pegrad' is a built-in method"),
+                      ("x sac_foo.py", "variant 'x': unknown script 'sac_foo.py'; valid choices: sac_pegrad.py"),
+                      ("only-a-name", "expected: NAME SCRIPT")]:
+        p = sh(["bash", SWEEP, "--dry-run", "--tasks", "dog-run", "--methods", "base", "--variant", spec], check=False)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and msg in p.stderr, p.stderr
+    fid = sh(["bash", SWEEP, "--list", "--config", REPO / "scripts" / "sweeps" / "cpu_fidelity.conf",
+              "--root", tmp_path / "f", "--seeds", "1", "--", "--autotune"])
+    cmds = [shlex.split(ln.split("\t")[1]) for ln in fid.stdout.splitlines()]
+    assert len(cmds) == 4 * 8  # 4 tasks x 8 methods
+    paper = [c for c in cmds if "pegrad-paper" in c and "cartpole-swingup" in c][0]
+    i = paper.index("--energy-loss")
+    assert paper[i:i + 6] == ["--energy-loss", "paper", "--energy-units", "raw", "--projection", "plain"]
+    assert paper[-1] == "--autotune" and "--total-timesteps" in paper
