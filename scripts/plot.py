@@ -380,15 +380,36 @@ def summary_rows(runs: list[Run], points: dict, n_boot: int) -> list[dict]:
             if ref is not None and stats[ref]["energy_mean"] != 0:
                 s["reference"] = ref
                 s["energy_change_pct"] = 100.0 * (s["energy_mean"] - stats[ref]["energy_mean"]) / stats[ref]["energy_mean"]
+                s["energy_rel"] = s["energy_mean"] / stats[ref]["energy_mean"]
             else:
                 s["reference"] = ""
-                s["energy_change_pct"] = float("nan")
+                s["energy_change_pct"] = s["energy_rel"] = float("nan")
+            r_ref = stats[ref]["return_mean"] if ref is not None else 0.0
+            s["return_rel"] = s["return_mean"] / r_ref if r_ref > 0 else float("nan")
             rows.append(s)
     return rows
 
 
 CSV_FIELDS = ("task", "method", "label", "n_seeds", "seeds", "return_mean", "return_ci_low", "return_ci_high",
-              "energy_mean", "energy_ci_low", "energy_ci_high", "energy_change_pct", "reference", "steps_mean")
+              "energy_mean", "energy_ci_low", "energy_ci_high", "energy_change_pct", "energy_rel", "return_rel",
+              "reference", "steps_mean")
+
+
+def scorecard(rows: list[dict], energy_max: float, return_min: float) -> list[str]:
+    """Per method: on how many tasks it uses <= energy_max x the reference's energy at >= return_min x
+    its return, and on how many it uses more energy than the reference."""
+    lines = ["", f"Target: energy ≤ {energy_max:g}× and return ≥ {return_min:g}× the reference's (means over seeds).", "",
+             "| method | tasks meeting the target | tasks using more energy than the reference | tasks |",
+             "| --- | --- | --- | --- |"]
+    for m in method_order({r["method"] for r in rows}):
+        rs = [r for r in rows if r["method"] == m and r["reference"] and r["method"] != r["reference"]]
+        if not rs:
+            continue
+        ok = [r["task"] for r in rs if r["energy_rel"] <= energy_max and r["return_rel"] >= return_min]
+        more = [r["task"] for r in rs if r["energy_rel"] > 1.0]
+        lines.append(f"| {rs[0]['label']} | {len(ok)} {('(' + ', '.join(ok) + ')') if ok else ''} | "
+                     f"{len(more)} {('(' + ', '.join(more) + ')') if more else ''} | {len(rs)} |")
+    return lines
 
 
 def write_tables(rows: list[dict], out: Path, args, written: list[Path]):
@@ -405,13 +426,17 @@ def write_tables(rows: list[dict], out: Path, args, written: list[Path]):
 
     lines = [f"Selected policy: **{args.select}**; energy: **{args.energy.replace('_', ' ')}** (Σ|τ|); "
              "mean over seeds [95 % bootstrap CI]; Δenergy relative to the task's reference run.", "",
-             "| task | method | seeds | return | energy | Δenergy vs ref |", "| --- | --- | --- | --- | --- | --- |"]
+             "| task | method | seeds | return | energy | Δenergy vs ref | return vs ref |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         d = "–" if math.isnan(r["energy_change_pct"]) else (
             "ref" if r["method"] == r["reference"] else f"{r['energy_change_pct']:+.1f} %")
+        rr = "–" if math.isnan(r["return_rel"]) or r["method"] == r["reference"] else f"{r['return_rel']:.2f}×"
         lines.append(f"| {r['task']} | {r['label']} | {r['n_seeds']} | {fmt(r['return_mean'])} "
                      f"[{fmt(r['return_ci_low'])}, {fmt(r['return_ci_high'])}] | {fmt(r['energy_mean'])} "
-                     f"[{fmt(r['energy_ci_low'])}, {fmt(r['energy_ci_high'])}] | {d} |")
+                     f"[{fmt(r['energy_ci_low'])}, {fmt(r['energy_ci_high'])}] | {d} | {rr} |")
+    if args.target:
+        lines += scorecard(rows, *args.target)
     p = out / "summary.md"
     p.write_text("\n".join(lines) + "\n")
     written.append(p)
@@ -435,6 +460,9 @@ def parse_args(argv=None):
     ap.add_argument("--smooth", type=int, default=1, help="moving average over this many logged points (default 1)")
     ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     ap.add_argument("--no-figures", action="store_true", help="tables only")
+    ap.add_argument("--target", type=float, nargs=2, metavar=("ENERGY_MAX", "RETURN_MIN"), default=None,
+                    help="add a score card: tasks where a method uses <= ENERGY_MAX x the reference's energy "
+                         "at >= RETURN_MIN x its return (e.g. --target 0.6 0.95)")
     args = ap.parse_args(argv)
     for name in ("last_k", "points", "smooth", "n_boot"):
         if getattr(args, name) < 1:

@@ -559,6 +559,27 @@ def test_plot_figures_and_table_equal_the_known_values(plot_sweep, tmp_path, sel
     assert md in p.stdout
 
 
+def test_plot_target_scorecard_counts_the_tasks(plot_sweep, tmp_path):
+    out = tmp_path / "fig"
+    p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--select", "final", "--n-boot", "200",
+            "--no-figures", "--target", "0.6", "0.95"])
+    rows = read_summary(out / "summary.csv")
+    ok, more = [], []
+    for task, known in TASKS_KNOWN.items():
+        ref_r = np.mean([pts[-1][1] for pts in known["base"].values()])
+        ref_e = np.mean([pts[-1][2] for pts in known["base"].values()])
+        r = np.mean([pts[-1][1] for pts in known["pegrad"].values()])
+        e = np.mean([pts[-1][2] for pts in known["pegrad"].values()])
+        row = rows[(task, "pegrad")]
+        assert float(row["return_rel"]) == pytest.approx(r / ref_r) and float(row["energy_rel"]) == pytest.approx(e / ref_e)
+        if e / ref_e <= 0.6 and r / ref_r >= 0.95:
+            ok.append(task)
+        if e / ref_e > 1:
+            more.append(task)
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("| PEGrad |")][0]
+    assert line.startswith(f"| PEGrad | {len(ok)} ") and f"| {len(more)} " in line, line
+
+
 def test_plot_follows_symlinked_run_dirs(plot_sweep, tmp_path):
     """A sweep assembled from links to run dirs kept elsewhere is read like a real one."""
     linked = tmp_path / "linked"
