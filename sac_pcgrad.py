@@ -15,6 +15,10 @@ rescaling (``pcgrad_project``).
 
     python sac_pcgrad.py --env dog-run
 
+The energy objective's options are those of ``sac_pegrad.py`` (``--energy-loss``,
+``--energy-units``, ``--projection adam``: here the conflict test and the projection
+both use Adam's preconditioned metric); docs/cpu_fidelity.md has the measurements.
+
 Design decisions as in ``sac_pegrad.py``: pessimistic max over the energy twin,
 no entropy term in the energy target, energy critic in units of a constant
 warm-up energy scale, bootstrapping through truncation, CleanRL's delayed actor
