@@ -460,6 +460,8 @@ def parse_args(argv=None):
     ap.add_argument("--smooth", type=int, default=1, help="moving average over this many logged points (default 1)")
     ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     ap.add_argument("--no-figures", action="store_true", help="tables only")
+    ap.add_argument("--finished", action="store_true",
+                    help="only runs that have finished (DONE in the run dir): a summary of a sweep still running")
     ap.add_argument("--target", type=float, nargs=2, metavar=("ENERGY_MAX", "RETURN_MIN"), default=None,
                     help="add a score card: tasks where a method uses <= ENERGY_MAX x the reference's energy "
                          "at >= RETURN_MIN x its return (e.g. --target 0.6 0.95)")
@@ -488,6 +490,10 @@ def main(argv=None) -> int:
             runs = _keep(runs, "task", args.tasks)
         if args.methods:
             runs = _keep(runs, "method", args.methods)
+        if args.finished:
+            runs = [r for r in runs if (r.path / "DONE").exists()]
+            if not runs:
+                raise PlotError("no finished run (a DONE file in its dir) under the given roots")
         keys = {}
         for r in runs:
             k = (r.task, r.method, r.seed)

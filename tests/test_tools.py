@@ -578,6 +578,9 @@ def test_plot_target_scorecard_counts_the_tasks(plot_sweep, tmp_path):
             more.append(task)
     line = [ln for ln in p.stdout.splitlines() if ln.startswith("| PEGrad |")][0]
     assert line.startswith(f"| PEGrad | {len(ok)} ") and f"| {len(more)} " in line, line
+    # --finished keeps only runs with DONE (none here: the fixture's runs are event files alone)
+    p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--no-figures", "--finished"], check=False)
+    assert p.returncode == 1 and "no finished run" in p.stderr
 
 
 def test_plot_follows_symlinked_run_dirs(plot_sweep, tmp_path):
