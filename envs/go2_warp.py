@@ -528,7 +528,7 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
         terminated = base_contact | (roll.abs() > go2.MAX_ROLL) | (pitch.abs() > go2.MAX_PITCH) | \
             (height < go2.MIN_BASE_HEIGHT)
         truncated = (self.episode_step >= go2.MAX_EPISODE_STEPS) & ~terminated
-        energy = e_abs if self.energy == "abs_torque" else e_mech
+        energy = e_mech if self.energy == "mech_power" else e_abs  # gear 1: abs_torque == abs_actuator_force
         self.ep_return += reward
         self.ep_energy += energy
         amp = self.amp_obs()
@@ -543,7 +543,8 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
 
         obs = self._observe(self._all)
         done = terminated | truncated
-        info = {"reward_terms": terms, "energy": energy, "energy_abs_torque": e_abs, "energy_mech_power": e_mech,
+        info = {"reward_terms": terms, "energy": energy, "energy_abs_torque": e_abs,
+                "energy_abs_actuator_force": e_abs, "energy_mech_power": e_mech,
                 "amp_obs": amp, "command": self.commands_t.clone(), "torque_sq": tau_sq,
                 "base_contact": base_contact, "_episode": done,
                 "episode": {"r": torch.where(done, self.ep_return, 0.0), "l": torch.where(done, self.episode_step, 0),

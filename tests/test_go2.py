@@ -99,9 +99,11 @@ def test_energy_is_meter_of_applied_pd_torques():
         meter.add(go2.to_actuator_order(tau), go2.to_actuator_order(vel))
     ref = meter.read()
     _, _, _, _, info = env.step(a)
-    for k in ("energy", "energy_abs_torque", "energy_mech_power"):
+    for k in ("energy", "energy_abs_torque", "energy_abs_actuator_force", "energy_mech_power"):
         assert info[k] == pytest.approx(ref[k], rel=1e-9)
     assert info["energy"] == info["energy_mech_power"] != info["energy_abs_torque"]
+    assert np.all(m.actuator_gear[:, 0] == 1.0)  # Go2: gear 1, torque == actuator force
+    assert info["energy_abs_torque"] == info["energy_abs_actuator_force"]
 
 
 # ------------------------------------------------------------------ task
@@ -651,7 +653,7 @@ def test_warp_matches_rollout_backend(warp_backend, device):
         np.testing.assert_allclose(np_(rw), rc, atol=5e-6)
         for k, v in ic["reward_terms"].items():
             np.testing.assert_allclose(np_(iw["reward_terms"][k]), v, atol=5e-6, err_msg=k)
-        for k in ("energy", "energy_abs_torque", "energy_mech_power", "torque_sq"):
+        for k in ("energy", "energy_abs_torque", "energy_abs_actuator_force", "energy_mech_power", "torque_sq"):
             np.testing.assert_allclose(np_(iw[k]), ic[k], rtol=1e-4, err_msg=k)
         np.testing.assert_allclose(np_(iw["amp_obs"]), ic["amp_obs"], atol=2e-3)
         np.testing.assert_array_equal(np_(tew), tec)
