@@ -538,7 +538,11 @@ def _one_line(text: str) -> str:
 
 def env_options(args: Args) -> dict:
     """Extra ``envs.make_env("go2-saw", energy=args.energy, **options)`` kwargs of the training env."""
-    return {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
+    opts = {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
+    if args.env_backend == "warp":  # evaluation (C backend) in the model variant the policy was trained in
+        from envs.go2 import GPU_MODEL_OPTIONS
+        opts["model_options"] = dict(GPU_MODEL_OPTIONS)
+    return opts
 
 
 def save_atomic(obj, path: str) -> None:
@@ -647,7 +651,7 @@ def export_policy(ckpt: dict, venv, out_dir: str) -> dict:
 def _eval_env(args: Args, n: int, seed: int, command):
     from envs.go2 import Go2VecEnv
     return Go2VecEnv(num_envs=n, seed=seed, energy=args.energy, fixed_command=command,
-                     domain_randomization=False, obs_noise=False)
+                     domain_randomization=False, obs_noise=False, model_options=env_options(args).get("model_options"))
 
 
 def evaluate(policy, args: Args, seed: int) -> dict:
@@ -731,7 +735,7 @@ def evaluate(policy, args: Args, seed: int) -> dict:
     # ---- return: one full episode per robot, the env's own commands ----
     from envs.go2 import Go2VecEnv
     venv = Go2VecEnv(num_envs=n, seed=seed + 2, energy=args.energy, fixed_command=None,
-                     domain_randomization=False, obs_noise=False)
+                     domain_randomization=False, obs_noise=False, model_options=env_options(args).get("model_options"))
     obs = venv.reset()
     got = np.zeros(n, bool)
     ret, length, energy = np.zeros(n), np.zeros(n), np.zeros(n)

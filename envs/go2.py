@@ -666,6 +666,8 @@ class Go2VecEnv:
                  model_options: dict | None = None, device: str | None = None):
         if backend not in VEC_BACKENDS:
             raise _err(f"unknown backend {backend!r}; valid choices: {', '.join(VEC_BACKENDS)}")
+        if backend == "warp":  # reached only when backend was passed positionally
+            raise _err("pass the warp backend as a keyword: Go2VecEnv(..., backend='warp')")
         if device not in (None, "cpu"):
             raise _err(f"the {backend} backend runs on the CPU (device None or 'cpu', got {device!r}); "
                        "device='cuda' needs backend='warp'")

@@ -369,13 +369,21 @@ def test_warp_backend_run_writes_the_same_scalars(tmp_path):
     except Exception as e:  # noqa: BLE001
         pytest.skip(f"MuJoCo Warp cannot run on this machine: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
     c, w = str(tmp_path / "c"), str(tmp_path / "w")
-    common = TINY + ["--method", "pegrad", "--total-timesteps", "128", "--eval-every", "0", "--checkpoint-every", "64"]
+    evals = ["--eval-every", "128", "--eval-episodes", "1", "--stand-burnin-s", "0.1", "--stand-seconds", "0.3",
+             "--walk-distance", "0.05", "--walk-startup-s", "0.1", "--walk-slowdown-s", "0.1"]
+    common = TINY + ["--method", "pegrad", "--total-timesteps", "128", "--checkpoint-every", "64"] + evals
     run(common + ["--run-dir", c])
     run(common + ["--run-dir", w, "--env-backend", "warp", "--device", "cpu"])
     sc, sw = scalars(c), scalars(w)
-    assert set(sw) == set(sc) and len(sw) > 20
+    assert set(sw) == set(sc) and len(sw) > 20 and ("eval/walk/success", 128) in sw
     assert all(math.isfinite(v) for v in sw.values())
     ck = torch.load(os.path.join(w, "checkpoints", "last.pt"), weights_only=False)
     assert ck["args"]["env_backend"] == "warp" and ck["env_state"]["backend"] == "warp"
+    # evaluation (C backend) uses the model variant the policy was trained in; evaluate.py rebuilds it
+    import envs
+    from envs.go2 import GPU_MODEL_OPTIONS
+    assert ck["env_options"]["model_options"] == GPU_MODEL_OPTIONS
+    e = envs.make_env(ck["env_id"], seed=0, energy=ck["args"]["energy"], **ck["env_options"])
+    assert e.unwrapped.sim.model(0).opt.iterations == GPU_MODEL_OPTIONS["iterations"]
     run(["--resume", w, "--total-timesteps", "192"])
     assert ("losses/disc_loss", 192) in scalars(w)
