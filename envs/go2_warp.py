@@ -284,6 +284,7 @@ class WarpSim:
                 self._substeps()
                 with wp.ScopedCapture(self.wp_device) as cap:
                     self._substeps()
+                wp.synchronize_device(self.wp_device)  # the warm-up ran on Warp's stream; torch writes next
             self._graph = cap.graph
         self.qpos.copy_(torch.as_tensor(m.qpos0, dtype=torch.float32, device=self.device))
         self.qvel.zero_()
