@@ -12,7 +12,8 @@ there; nothing is redefined here). What runs where:
   law (the compiled model's affine servos, as on the C backends: ``tau = clip(Kp (q* - q) - Kd qd,
   +-limit)`` applied in every substep) and the per-substep energy accumulation (one small Warp
   kernel after every substep: sum w|tau|, sum w|tau qd|, sum tau^2, foot touch > 1 N, base-floor
-  contact). On CUDA the 4 substeps and the accumulation are captured once in a CUDA graph.
+  contact). The 4 substeps and the accumulation are captured once as a graph (a CUDA graph on
+  the GPU; on the CPU Warp replays the recorded launches, 1.4-8x faster than launching them).
 * **torch (the same device)**: observations, noise, commands and their resampling, the reward
   terms, terminations, auto-resets, pushes and domain randomisation, batched over the N envs on
   tensors that share memory with the Warp arrays (``warp.to_torch``); no per-env Python loop.
@@ -277,9 +278,10 @@ class WarpSim:
             self._derived = [t(getattr(self.m, f)) for f in DERIVED_FIELDS]
             self._inertia_constants = InertiaConstants(m, self.device)
         self._graph = None
-        if (self.wp_device.is_cuda if graph is None else bool(graph)) and self.wp_device.is_cuda:
-            # CUDA graph of one policy step; the warm-up run loads every module before the capture
-            # (it steps the placeholder state, which reset() overwrites)
+        if graph is None or graph:  # a captured graph per policy step (Warp replays graphs on a CPU too)
+            # one policy step as a graph (CUDA graph, or Warp's CPU replay: no Python launch overhead);
+            # the warm-up run loads every module before the capture (it steps the placeholder state,
+            # which reset() overwrites)
             with wp.ScopedDevice(self.wp_device):
                 self._substeps()
                 with wp.ScopedCapture(self.wp_device) as cap:
@@ -339,8 +341,9 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
 
     Same constructor and methods as :class:`envs.go2.Go2VecEnv`; ``num_threads`` is ignored;
     ``device`` "cuda" (default when available) or "cpu" (Warp's CPU device); ``model_options``
-    (default :data:`envs.go2.GPU_MODEL_OPTIONS`); ``graph`` (CUDA graph of a policy step, default
-    on CUDA). Tensors in and out: see the module docstring."""
+    (default :data:`envs.go2.GPU_MODEL_OPTIONS`); ``graph`` (replay a captured graph of the policy
+    step, default True; False launches the kernels one by one, same results). Tensors in and out:
+    see the module docstring."""
 
     def __init__(self, num_envs: int = 1, seed: int | None = 0, energy: str = "abs_torque",
                  fixed_command=None, domain_randomization: bool = True, obs_noise: bool = True,

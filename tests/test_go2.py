@@ -730,6 +730,12 @@ def test_warp_contract_and_state_round_trip(warp_backend):
         o2, r2, *_ = w2.step(a)
         torch.testing.assert_close(o2, o, rtol=0, atol=0)
         torch.testing.assert_close(r2, r, rtol=0, atol=0)
+    # the replayed graph of a policy step (the default) and kernel-by-kernel launches agree exactly
+    runs = []
+    for graph in (True, False):
+        g = go2.Go2VecEnv(num_envs=2, seed=5, backend="warp", device="cpu", graph=graph)
+        runs.append(torch.stack([g.reset()] + [g.step(a)[0] for a in acts[:5]]))
+    torch.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
     with pytest.raises(envs.EnvError, match="valid choices: cuda, cpu"):
         go2.Go2VecEnv(num_envs=1, backend="warp", device="tpu")
     with pytest.raises(envs.EnvError, match="needs backend='warp'"):
