@@ -378,7 +378,8 @@ def test_warp_backend_run_writes_the_same_scalars(tmp_path):
     assert set(sw) == set(sc) and len(sw) > 20 and ("eval/walk/success", 128) in sw
     assert all(math.isfinite(v) for v in sw.values())
     ck = torch.load(os.path.join(w, "checkpoints", "last.pt"), weights_only=False)
-    assert ck["args"]["env_backend"] == "warp" and ck["env_state"]["backend"] == "warp"
+    env_st = ck["env_state"].get("env", ck["env_state"])  # envs.env_state may wrap the env's own state
+    assert ck["args"]["env_backend"] == "warp" and env_st["backend"] == "warp"
     # evaluation (C backend) uses the model variant the policy was trained in; evaluate.py rebuilds it
     import envs
     from envs.go2 import GPU_MODEL_OPTIONS
