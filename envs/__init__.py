@@ -24,6 +24,7 @@ import importlib
 import gymnasium as gym
 
 from envs.energy import ENERGY_MODES, EnergyError, EnergyMeter, check_energy_mode
+from envs.errors import EnvError
 from envs.snapshot import env_state, restore_env
 from envs.wrappers import RecordEpisodeStatistics
 
@@ -46,10 +47,6 @@ PAPER_TASKS = (
     "dog-stand", "dog-walk", "dog-trot", "dog-run",
     "h1-stand", "h1-walk", "h1-run", "h1-sit_simple",
 )
-
-
-class EnvError(ValueError):
-    """Bad env configuration; the message names the valid choices."""
 
 
 # dm_control suite task names, without importing dm_control (fast, and listed for errors).

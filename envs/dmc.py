@@ -24,6 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless default; users can overrid
 import gymnasium as gym
 import mujoco
 import numpy as np
+from dm_control.rl.control import PhysicsError
 
 from envs.energy import EnergyMeter
 
@@ -107,23 +108,29 @@ class DMCEnv(gym.Env):
         return self._obs(), {}
 
     def step(self, action):
-        a = np.minimum(np.maximum(np.asarray(action, dtype=np.float64), -1.0), 1.0)
+        a = np.asarray(action, dtype=np.float64)
+        if not np.all(np.isfinite(a)):  # never handed to MuJoCo: the episode ends here
+            return self._unstable_step()
+        a = np.minimum(np.maximum(a, -1.0), 1.0)
         ctrl = self._act_mid + self._act_scale * a
         physics, model, data, meter = self._physics, self._model, self._data, self.meter
         self._task.before_step(ctrl, physics)
         # Same call sequence as dm_control's legacy Physics.step(n), one substep at a time.
-        with physics.check_invalid_state():
-            if self._rk4:
-                for _ in range(self._n_sub):
-                    mujoco.mj_step(model, data)
+        try:
+            with physics.check_invalid_state():
+                if self._rk4:
+                    for _ in range(self._n_sub):
+                        mujoco.mj_step(model, data)
+                        meter.add(data.actuator_force, data.actuator_velocity)
+                else:
+                    mujoco.mj_step2(model, data)
                     meter.add(data.actuator_force, data.actuator_velocity)
-            else:
-                mujoco.mj_step2(model, data)
-                meter.add(data.actuator_force, data.actuator_velocity)
-                for _ in range(self._n_sub - 1):
-                    mujoco.mj_step(model, data)
-                    meter.add(data.actuator_force, data.actuator_velocity)
-            mujoco.mj_step1(model, data)
+                    for _ in range(self._n_sub - 1):
+                        mujoco.mj_step(model, data)
+                        meter.add(data.actuator_force, data.actuator_velocity)
+                mujoco.mj_step1(model, data)
+        except PhysicsError:  # a divergence ends the episode instead of the run
+            return self._unstable_step()
         self._task.after_step(physics)
         reward = float(self._task.get_reward(physics) or 0.0)
         self._steps += 1
@@ -135,6 +142,18 @@ class DMCEnv(gym.Env):
             info["discount"] = float(discount)
         self._env._reset_next_step = terminated or truncated
         return self._obs(), reward, terminated, truncated, info
+
+    def _unstable_step(self):
+        """A step that could not be simulated (non-finite action, physics divergence): terminated,
+        zero reward and energy, a finite observation, ``info["physics_unstable"] = True``."""
+        self.meter.reset()
+        info = self.meter.read()
+        info["physics_unstable"] = True
+        info["discount"] = 0.0
+        self._steps += 1
+        self._env._reset_next_step = True
+        obs = np.nan_to_num(self._obs(), nan=0.0, posinf=0.0, neginf=0.0)
+        return obs, 0.0, True, False, info
 
     # ------------------------------------------------------- checkpointing
     def get_state(self) -> dict:

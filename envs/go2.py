@@ -2,8 +2,8 @@
 
     from envs.go2 import Go2VecEnv, make, load_demos
     env = make("saw", seed=0)                          # one gymnasium.Env (make_env("go2-saw") wraps it)
-    venv = Go2VecEnv(num_envs=64, seed=0)              # N envs stepped together (PPO)
-    obs = venv.reset()                                 # (N, 48) float32
+    venv = Go2VecEnv(num_envs=64, seed=0)              # a gymnasium.vector.VectorEnv (PPO)
+    obs, info = venv.reset()                           # (N, 48) float32
     obs, reward, terminated, truncated, info = venv.step(actions)   # actions (N, 12)
 
 Model: ``envs/assets/go2/go2.xml`` (numbers from Unitree's go2.xml, BSD-3). Its 12 torque
@@ -72,6 +72,7 @@ from mujoco import rollout as mj_rollout
 import numpy as np
 
 from envs.energy import EnergyMeter, check_energy_mode, check_energy_weights
+from envs.errors import EnvError
 
 ASSET_DIR = Path(__file__).resolve().parent / "assets" / "go2"
 XML_PATH = ASSET_DIR / "go2.xml"
@@ -152,16 +153,8 @@ INIT_CLEARANCE = 0.01
 _SIG = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
-class Go2Error(ValueError):
-    """Bad Go2 configuration (the message names the valid choices)."""
-
-
 def _err(msg: str) -> Exception:
-    try:
-        from envs import EnvError
-        return EnvError(msg)
-    except ImportError:  # pragma: no cover
-        return Go2Error(msg)
+    return EnvError(msg)
 
 
 # ------------------------------------------------------------------ model
@@ -520,7 +513,8 @@ class _SaWTask:
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.n, 12):
             raise _err(f"actions must have shape ({self.n}, 12), got {a.shape}")
-        a = np.clip(np.nan_to_num(a, nan=0.0), -ACTION_CLIP, ACTION_CLIP)
+        bad_action = ~np.isfinite(a).all(axis=1)  # simulated with a zero action, then ended
+        a = np.clip(np.where(bad_action[:, None], 0.0, a), -ACTION_CLIP, ACTION_CLIP)
         targets = DEFAULT_DOF_POS + ACTION_SCALE * a
         sens = self.sim.step(to_actuator_order(targets))
         self.last_actions[:] = a
@@ -564,6 +558,14 @@ class _SaWTask:
         base_contact = (sens[:, :, self.lay.s_base] > 0.5).any(axis=1)
         terminated = base_contact | (np.abs(roll) > MAX_ROLL) | (np.abs(pitch) > MAX_PITCH) | \
             (height < MIN_BASE_HEIGHT)
+        # faults end the episode (terminated, info["physics_unstable"]) as in every env of the package
+        unstable = bad_action | ~np.isfinite(self.sim.state).all(axis=1) | ~np.isfinite(sens).all(axis=(1, 2))
+        if unstable.any():
+            terminated = terminated | unstable
+            for k in terms:
+                terms[k] = np.where(unstable, 0.0, np.nan_to_num(terms[k]))
+            reward = np.where(unstable, 0.0, reward)
+            e_abs, e_mech, tau_sq = (np.where(unstable, 0.0, x) for x in (e_abs, e_mech, tau_sq))
         truncated = (self.episode_step >= MAX_EPISODE_STEPS) & ~terminated
 
         energy = e_abs if self.energy_mode == "abs_torque" else e_mech
@@ -585,14 +587,26 @@ class _SaWTask:
             "reward_terms": terms,
             "energy": energy, "energy_abs_torque": e_abs, "energy_mech_power": e_mech,
             "amp_obs": amp, "command": self.commands.copy(), "torque_sq": tau_sq,
-            "base_contact": base_contact,
+            "base_contact": base_contact, "physics_unstable": unstable,
         }
         return reward, terminated, truncated, info
 
 
 # ------------------------------------------------------------------ batched env (the PPO contract)
-class Go2VecEnv:
-    """N Go2 SaW envs stepped together, auto-reset (see the module docstring for the task).
+class Go2VecEnv(gym.vector.VectorEnv):
+    """N Go2 SaW envs stepped together, a ``gymnasium.vector.VectorEnv`` (see the module docstring
+    for the task): ``reset(seed=None, options=None) -> (obs (N, 48), info)``,
+    ``step(actions (N, 12)) -> (obs, reward, terminated, truncated, info)``, spaces
+    ``single_observation_space``/``single_action_space`` and their batched ``observation_space``/
+    ``action_space``.
+
+    Autoreset: ``metadata["autoreset_mode"]`` is Gymnasium's ``SAME_STEP``. An env whose episode
+    ends in a step is reset inside that step: the returned observation is the new episode's first,
+    and ``info["final_obs"]`` (N, 48) holds the ended episode's last observation where
+    ``info["_final_obs"]`` is true (zeros elsewhere); ``info["episode"]`` / ``info["_episode"]``
+    give the ended episodes' return ``r``, length ``l`` and energy ``e``. A fault (a non-finite
+    action, a non-finite simulator state) ends that env's episode: ``terminated`` and
+    ``info["physics_unstable"]`` (N,) bool.
 
     Contract additions: ``energy_weights`` (per actuator, as :func:`envs.make_env`), ``backend``
     ("rollout" default, or "loop") and ``num_threads`` (rollout threads, default
@@ -609,6 +623,11 @@ class Go2VecEnv:
         self._task = _SaWTask(num_envs, seed, energy, energy_weights, fixed_command, domain_randomization,
                               obs_noise, backend, num_threads)
         self.num_envs = self._task.n
+        self.metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.single_action_space = gym.spaces.Box(-ACTION_CLIP, ACTION_CLIP, (ACT_DIM,), np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.obs_dim = OBS_DIM
         self.act_dim = ACT_DIM
         self.amp_obs_dim = AMP_OBS_DIM
@@ -632,13 +651,14 @@ class Go2VecEnv:
     def commands(self) -> np.ndarray:
         return self._task.commands
 
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        """Reset every env (``seed`` reseeds env i with ``seed + i``); returns (N, 48) float32."""
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset every env (``seed`` reseeds env i with ``seed + i``); returns ``(obs (N, 48) float32,
+        {"command": (N, 3)})``."""
         if seed is not None:
             self._task.seed(seed)
         for i in range(self.num_envs):
             self._task.reset_env(i)
-        return self._task.observe().astype(np.float32)
+        return self._task.observe().astype(np.float32), {"command": self.commands.copy()}
 
     def step(self, actions):
         t = self._task
@@ -652,11 +672,11 @@ class Go2VecEnv:
         final = np.zeros_like(obs, dtype=np.float32)
         idx = np.flatnonzero(done)
         if idx.size:
-            final[idx] = obs[idx]
+            final[idx] = np.nan_to_num(obs[idx], nan=0.0, posinf=0.0, neginf=0.0)
             for i in idx:
                 t.reset_env(i)
             obs[idx] = t.observe(idx)
-        info["final_obs"] = final
+        info["final_obs"], info["_final_obs"] = final, done.copy()
         return obs.astype(np.float32), reward, terminated, truncated, info
 
     def amp_obs(self) -> np.ndarray:
@@ -792,6 +812,10 @@ class Go2SaWEnv(gym.Env):
         info["command"] = tinfo["command"][0]
         info["base_contact"] = bool(tinfo["base_contact"][0])
         info["torque_sq"] = float(tinfo["torque_sq"][0])
+        if tinfo["physics_unstable"][0]:  # as in every env of the package: only when true
+            info = {**info, "energy": 0.0, "energy_abs_torque": 0.0, "energy_mech_power": 0.0,
+                    "physics_unstable": True}
+            obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
         term, trunc = bool(terminated[0]), bool(truncated[0])
         self._needs_reset = term or trunc
         return obs, float(reward[0]), term, trunc, info

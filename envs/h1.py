@@ -80,7 +80,8 @@ Termination
       the option, to compare returns with HumanoidBench's success bars
       (:data:`SUCCESS_BARS`);
     * ``physics_unstable`` (only when true): MuJoCo detected a divergence and reset
-      the state; the step then ends the episode (``terminated``) with reward 0.
+      the state, or the action was not finite (it is then not simulated); the step ends
+      the episode (``terminated``) with reward 0, as in every env of the package.
 
 Everything the reward reads (site positions, torso orientation, COM velocity) is
 evaluated at the state the observation shows: the physics substeps are run with
@@ -103,6 +104,7 @@ import numpy as np
 from dm_control.utils import rewards
 
 from envs.energy import EnergyMeter
+from envs.errors import EnvError
 
 __all__ = [
     "ASSETS", "CONTROL_DT", "EPISODE_STEPS", "FRAME_SKIP", "JOINT_NAMES", "OBS_DIM", "SUCCESS_BARS",
@@ -156,7 +158,6 @@ _OPTIONS = ("small_control", "render_mode", "render_size", "camera")
 
 
 def _error(msg: str) -> Exception:
-    from envs import EnvError  # late import: envs/__init__ imports this module lazily
     return EnvError(msg)
 
 
@@ -316,6 +317,11 @@ class H1Env(gym.Env):
         if a.shape != (NU,):
             raise _error(f"action must have shape ({NU},), got {a.shape}")
         m, d, meter = self.model, self.data, self.meter
+        if not np.all(np.isfinite(a)):  # never handed to MuJoCo: the episode ends as on a divergence
+            meter.reset()
+            info = {**meter.read(), "physics_unstable": True}
+            self._steps += 1
+            return np.nan_to_num(self._obs(), nan=0.0, posinf=0.0, neginf=0.0), 0.0, True, False, info
         d.ctrl[:] = self._act_mid + self._act_scale * np.clip(a, -1.0, 1.0)
         # dm_control's pattern: the same trajectory as FRAME_SKIP mj_step calls, but the
         # final mj_step1 leaves positions, velocities and sensors computed for the new state.

@@ -317,7 +317,7 @@ def test_batched_equals_single_envs():
     n, seed, steps = 3, 11, 120
     venv = go2.Go2VecEnv(num_envs=n, seed=seed, backend="rollout", num_threads=2)
     singles = [go2.make("saw", seed=seed + i) for i in range(n)]
-    obs_v = venv.reset()
+    obs_v, _ = venv.reset()
     obs_s = np.stack([e.reset()[0] for e in singles])
     np.testing.assert_array_equal(obs_v, obs_s)
     rng = np.random.default_rng(0)
@@ -348,7 +348,7 @@ def test_rollout_and_loop_backends_identical():
     out = []
     for backend in ("rollout", "loop"):
         venv = go2.Go2VecEnv(num_envs=4, seed=2, backend=backend)
-        obs = [venv.reset()]
+        obs = [venv.reset()[0]]
         rng = np.random.default_rng(5)
         e = []
         for _ in range(40):
@@ -363,7 +363,7 @@ def test_rollout_and_loop_backends_identical():
 
 def test_vec_env_contract():
     venv = go2.Go2VecEnv(num_envs=2, seed=0, fixed_command=(0.5, 0.0, 0.0))
-    obs = venv.reset()
+    obs, _ = venv.reset()
     assert obs.shape == (2, 48) and obs.dtype == np.float32
     assert (venv.num_envs, venv.obs_dim, venv.act_dim) == (2, 48, 12) and venv.dt == pytest.approx(0.02)
     assert venv.kp == 20 and venv.kd == 0.5 and venv.action_scale == 0.25

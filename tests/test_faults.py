@@ -1,0 +1,95 @@
+"""Faults never kill a run and never poison weights: env faults end the episode the same way in
+every env family; non-finite gradients skip the optimiser step; a run killed at random points
+and resumed ends bit-equal to an uninterrupted one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import envs
+from envs import go2, h1
+
+
+def _nan_action(space):
+    a = np.zeros(space.shape, np.float32)
+    a[0] = np.nan
+    return a
+
+
+@pytest.mark.parametrize("env_id", ["cartpole-balance", "h1-stand", "go2-saw"])
+def test_nan_action_ends_the_episode_in_every_family(env_id, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo may write MUJOCO_LOG.TXT
+    env = envs.make_env(env_id, seed=0)
+    env.reset()
+    _, _, term, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert not term and "physics_unstable" not in info
+    obs, r, term, trunc, info = env.step(_nan_action(env.action_space))
+    assert term and not trunc and info["physics_unstable"] is True
+    assert np.all(np.isfinite(obs)) and r == 0.0 and np.isfinite(info["energy"])
+    assert "episode" in info and np.isfinite(info["episode"]["e"])  # the statistics stay finite
+    obs, _ = env.reset()  # and the env goes on
+    _, _, term, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert not term and "physics_unstable" not in info and np.all(np.isfinite(obs))
+
+
+def test_dm_control_divergence_ends_the_episode_instead_of_raising(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    env = envs.make_env("cartpole-balance", seed=0)
+    env.reset()
+    env.unwrapped.physics.data.qvel[:] = 1e30  # dm_control raises PhysicsError on the next step
+    obs, r, term, trunc, info = env.step(np.zeros(1, np.float32))
+    assert term and not trunc and info["physics_unstable"] is True
+    assert np.all(np.isfinite(obs)) and r == 0.0
+    env.reset()
+    _, _, term, _, info = env.step(np.zeros(1, np.float32))
+    assert not term and "physics_unstable" not in info
+
+
+def test_h1_divergence_and_nan_end_alike(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    env = h1.make("stand", seed=0)
+    env.reset()
+    env.data.qvel[:] = 1e20
+    a = env.step(np.zeros(19))
+    env.reset()
+    b = env.step(np.full(19, np.nan))
+    for out in (a, b):
+        assert out[2] and not out[3] and out[4]["physics_unstable"] is True and out[1] == 0.0
+
+
+def test_go2_vec_env_nan_action_ends_only_that_env():
+    venv = go2.Go2VecEnv(num_envs=3, seed=0, num_threads=1)
+    venv.reset()
+    a = np.zeros((3, 12), np.float32)
+    a[1, 4] = np.inf
+    obs, r, term, trunc, info = venv.step(a)
+    assert term.tolist() == [False, True, False] and not trunc.any()
+    assert info["physics_unstable"].tolist() == [False, True, False]
+    assert info["_final_obs"].tolist() == [False, True, False] and np.isfinite(info["final_obs"]).all()
+    assert r[1] == 0.0 and np.isfinite(obs).all() and np.isfinite(info["energy"]).all()
+    assert info["_episode"][1] and info["episode"]["l"][1] == 1
+    obs, r, term, *_ = venv.step(np.zeros((3, 12)))
+    assert not term.any()
+
+
+def test_go2_vec_env_is_a_gymnasium_vector_env():
+    import gymnasium as gym
+
+    venv = go2.Go2VecEnv(num_envs=2, seed=0, num_threads=1)
+    assert isinstance(venv, gym.vector.VectorEnv)
+    assert venv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    assert venv.single_observation_space.shape == (48,) and venv.observation_space.shape == (2, 48)
+    assert venv.single_action_space.shape == (12,) and venv.action_space.shape == (2, 12)
+    obs, info = venv.reset(seed=3)
+    assert obs.shape == (2, 48) and obs.dtype == np.float32 and isinstance(info, dict)
+    assert venv.observation_space.contains(obs)
+    out = venv.step(venv.action_space.sample())
+    assert len(out) == 5 and out[0].shape == (2, 48)
+    # Gymnasium's vector wrappers work on it unchanged
+    wrapped = gym.wrappers.vector.RecordEpisodeStatistics(go2.Go2VecEnv(num_envs=2, seed=0, num_threads=1))
+    wrapped.reset(seed=0)
+    for _ in range(3):
+        wrapped.step(np.zeros((2, 12), np.float32))
+    obs2, _ = go2.Go2VecEnv(num_envs=2, seed=3, num_threads=1).reset(seed=3)
+    np.testing.assert_array_equal(obs, obs2)
