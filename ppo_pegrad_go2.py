@@ -25,7 +25,7 @@ clipped surrogate.
 
     python ppo_pegrad_go2.py --method pegrad                      # train (paper's settings)
     python ppo_pegrad_go2.py --resume runs/<dir>                  # continue a run exactly
-    python ppo_pegrad_go2.py --resume runs/<dir> --export --total-timesteps 0   # export only
+    python export_policy.py runs/<dir>                            # TorchScript + ONNX + JSON
 
 Numbers: PPO hyperparameters from legged_gym / rsl_rl (Rudin et al. 2022, BSD-3): lr 1e-3 with
 the adaptive KL schedule (desired KL 0.01), 24 steps x 4096 envs, 5 epochs x 4 minibatches,
@@ -37,29 +37,25 @@ penalty 5 on demonstration samples) from IsaacGymEnvs' AMP (NVIDIA, BSD-3). Code
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import io
-import json
 import math
 import os
-import pickle
-import random
-import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
-from typing import Optional
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional, get_args
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import run_harness
+from envs.energy import ENERGY_MODES
+
 SCRIPT = "ppo_pegrad_go2"
 ENV_ID = "go2-saw"
-METHODS = ("pegrad", "lambda", "penalty", "pegrad-chain")
-ENERGY_MODES = ("abs_torque", "mech_power")
 PAPER_TORQUE_WEIGHT = 0.0002  # the paper's torque-penalty weight (Appendix table)
+Method = Literal["pegrad", "lambda", "penalty", "pegrad-chain"]
+METHODS = get_args(Method)
 
 
 @dataclass
@@ -76,7 +72,7 @@ class Args:
     run_dir: Optional[str] = None
     """run directory (default runs/{env}__{exp_name}__{seed}__{int(time)})"""
     resume: Optional[str] = None
-    """a run directory: continue it from its checkpoints/last.pt (flags given on the command line override the stored ones)"""
+    """a run directory: continue it from its checkpoints/last.pt with its stored arguments and budget (run_harness.MAY_CHANGE_ON_RESUME: what may change)"""
     checkpoint_every: int = 5_000_000
     """write checkpoints/last.pt every this many env steps (and always at the end)"""
     eval_every: int = 20_000_000
@@ -84,13 +80,13 @@ class Args:
     eval_episodes: int = 8
     """robots evaluated in parallel in each protocol (and episodes of the return evaluation)"""
     export: bool = False
-    """at the end, export the policy (TorchScript, ONNX if available, JSON of the deployment constants) to {run_dir}/export"""
+    """at the end, export the policy (export_policy.py: TorchScript, ONNX, JSON of the deployment constants) to {run_dir}/export"""
     num_threads: int = 0
     """torch CPU threads (0: leave torch's default)"""
     env_threads: Optional[int] = None
     """simulator threads (mujoco.rollout; default min(cpu count, num_envs))"""
     # ---- environment ------------------------------------------------------------------------
-    energy: str = "abs_torque"
+    energy: Literal[ENERGY_MODES] = "abs_torque"
     """energy objective: abs_torque (sum |tau|, the paper's) or mech_power (sum |tau * qd|)"""
     domain_randomization: bool = True
     """friction / mass / push randomisation in the training simulator"""
@@ -99,8 +95,8 @@ class Args:
     demo_path: Optional[str] = None
     """AMP demonstration .npz (default: the one shipped with envs.go2)"""
     # ---- method -----------------------------------------------------------------------------
-    method: str = "pegrad"
-    """pegrad | lambda | penalty | pegrad-chain"""
+    method: Method = "pegrad"
+    """pegrad | lambda | penalty | pegrad-chain (see the module docstring)"""
     lam: float = 0.01
     """lambda method only: A = A_r - lam * A_e, with A_e the advantage of dt * energy (energy weighted like the env's reward terms, as a penalty -lam * dt * energy would be)"""
     torque_penalty: float = PAPER_TORQUE_WEIGHT
@@ -180,6 +176,7 @@ class Args:
     """walking: slow-down seconds at zero command after the distance, not measured"""
 
 
+
 # ============================================================================================
 # Pure pieces: GAE, style reward, projections (no env needed; tested in tests/test_ppo_go2.py)
 # ============================================================================================
@@ -228,36 +225,25 @@ def style_reward(logits: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
 
 
 def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
-    """Algorithm 1 (PEGrad), branch-free: returns (update, g_e_perp, diagnostics).
+    """Algorithm 1 (PEGrad) on two flat gradients, branch-free; returns ``(update, stats)``.
 
-    g_e_perp = g_e - (g_r.g_e / g_r.g_r) g_r, rescaled by min(1, ||g_r|| / ||g_e_perp||);
-    update = g_r + g_e_perp. Written with clamp/addcmul only (no .item(), no Python branch on a
-    tensor), so it runs under torch.compile / CUDA graphs. The arithmetic runs in float64, whose
-    range holds the squares of any float32 gradient, so huge, tiny or very unequal norms neither
-    overflow nor underflow; results come back in the input dtype (the same numerics as
-    ``sac_pegrad.pegrad_project``, and the same shared tests in tests/test_projection.py).
-    Zero gradients are safe and finite: g_r = 0 gives g_e_perp = 0 (its norm is bounded by
-    ||g_r|| = 0) and update = 0; g_e = 0 gives update = g_r. ``eps`` only guards divisions.
-    Diagnostics (0-dim tensors): cos_gr_ge, norm_gr, norm_ge, norm_ge_perp (after rescaling),
-    rescaled (1.0 where the rescale was active).
+    The same contract, numerics and stats keys as ``sac_pegrad.pegrad_project`` (and the same
+    shared tests in tests/test_projection.py): g_E_perp = g_E - (g_R.g_E / g_R.g_R) g_R, rescaled
+    by min(1, ||g_R|| / ||g_E_perp||); update = g_R + g_E_perp (so ``update - g_r`` is the
+    rescaled g_E_perp). float64 arithmetic, results in the input dtype; g_R = 0 gives update = 0,
+    g_E = 0 gives update = g_R, never NaN. ``stats`` (0-dim): cos, norm_gr, norm_ge,
+    norm_ge_perp (after the rescale), rescaled (1.0 where the rescale fired).
     """
     r = g_r.to(torch.float64, copy=True)
-    perp = g_e.to(torch.float64, copy=True)  # becomes g_e_perp in place
+    perp = g_e.to(torch.float64, copy=True)  # becomes g_E_perp in place
     rr, ee, re = r @ r, perp @ perp, r @ perp
     perp.addcmul_(r, -re / rr.clamp_min(eps))
     n_r, n_e, n_p = rr.sqrt(), ee.sqrt(), torch.linalg.vector_norm(perp)
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
-    perp.mul_(scale)
-    update = r.add_(perp)
-    diag = {
-        "cos_gr_ge": re / (n_r * n_e).clamp_min(eps),
-        "norm_gr": n_r,
-        "norm_ge": n_e,
-        "norm_ge_perp": scale * n_p,
-        "rescaled": (n_p > n_r).double(),
-    }
-    dtype = g_r.dtype
-    return update.to(dtype), perp.to(dtype), {k: v.to(dtype) for k, v in diag.items()}
+    update = r.addcmul_(perp, scale)
+    stats = {"cos": re / (n_r * n_e).clamp_min(eps), "norm_gr": n_r, "norm_ge": n_e,
+             "norm_ge_perp": scale * n_p, "rescaled": (n_p > n_r).double()}
+    return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
 
 
 def chain_project(grads: torch.Tensor, eps: float = 1e-12, rel_tol: float = 1e-5):
@@ -443,13 +429,11 @@ def scalarised_advantage(adv: torch.Tensor, lam: float, reward_dt: float, energy
 
 
 def validate(args: Args) -> None:
-    """One-line errors for bad command-line input (raised after parsing)."""
-    def bad(msg):
-        raise SystemExit(f"error: {msg}")
-    if args.method not in METHODS:
-        bad(f"unknown --method {args.method!r}; valid choices: {', '.join(METHODS)}")
-    if args.energy not in ENERGY_MODES:
-        bad(f"unknown --energy {args.energy!r}; valid choices: {', '.join(ENERGY_MODES)}")
+    """One-line errors for bad values (tyro already checked the types and the choices)."""
+    bad = run_harness.fail
+    for name, choices in (("method", METHODS), ("energy", ENERGY_MODES)):
+        if getattr(args, name) not in choices:
+            bad(f"unknown --{name} {getattr(args, name)!r}; valid choices: {', '.join(choices)}")
     if not (args.lam >= 0 and math.isfinite(args.lam)):
         bad(f"--lam must be a finite number >= 0, got {args.lam}")
     if not (args.torque_penalty >= 0 and math.isfinite(args.torque_penalty)):
@@ -478,70 +462,21 @@ def validate(args: Args) -> None:
     if not args.actor_hidden or not args.critic_hidden or not args.disc_hidden or \
             min(args.actor_hidden + args.critic_hidden + args.disc_hidden) < 1:
         bad("--actor-hidden, --critic-hidden and --disc-hidden need at least one positive size")
-    if args.resume is not None and not os.path.isfile(os.path.join(args.resume, "checkpoints", "last.pt")):
-        bad(f"--resume {args.resume!r}: no checkpoints/last.pt in that directory")
 
 
 def parse_args(argv=None) -> Args:
-    """tyro parsing; with --resume the stored Args are the defaults (the CLI overrides them)."""
-    import tyro
-    argv = list(sys.argv[1:] if argv is None else argv)
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--resume", default=None)
-    known, _ = pre.parse_known_args(argv)
-    default = Args()
-    if known.resume is not None:
-        path = os.path.join(known.resume, "checkpoints", "last.pt")
-        if not os.path.isfile(path):
-            raise SystemExit(f"error: --resume {known.resume!r}: no checkpoints/last.pt in that directory")
-        stored = torch.load(path, map_location="cpu", weights_only=False)["args"]
-        names = {f.name for f in fields(Args)}
-        stored = {k: (tuple(v) if isinstance(v, list) else v) for k, v in stored.items() if k in names}
-        default = Args(**{**asdict(default), **stored, "resume": known.resume})
-    buf = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(buf):
-            args = tyro.cli(Args, args=argv, default=default)
-    except SystemExit as e:
-        text = buf.getvalue()
-        if not e.code:  # --help: show tyro's text as is
-            sys.stdout.write(text)
-            raise
-        raise SystemExit(f"error: {_one_line(text)}") from None
-    sys.stdout.write(buf.getvalue())
-    validate(args)
-    return args
-
-
-def _one_line(text: str) -> str:
-    """tyro's boxed parse error -> its first informative line (one-line CLI errors)."""
-    lines = [ln.strip(" │╭╮╰╯─\t") for ln in text.splitlines()]
-    lines = [ln for ln in lines if ln and not ln.startswith(("For full helptext", "Argument helptext"))]
-    head = [ln for ln in lines if not set(ln) <= set("─-")]
-    msg = head[1] if len(head) > 1 and head[0].endswith(("error", "options", "arguments")) else (head[0] if head else "bad arguments")
-    return f"{msg} (run with --help for the options)"
+    """tyro (run_harness.parse_cli): one-line errors; with --resume the stored Args are the defaults."""
+    return run_harness.parse_cli(Args, argv, validate)
 
 
 # ============================================================================================
-# Checkpoints and the deployable policy
+# The deployable policy and the evaluation protocols
 # ============================================================================================
 
 def env_options(args: Args) -> dict:
-    """Extra ``envs.make_env("go2-saw", energy=args.energy, **options)`` kwargs of the training env."""
+    """Extra ``envs.make_env("go2-saw", energy=args.energy, **options)`` kwargs of the training env
+    (evaluations turn both off: ``envs.go2_protocols.EVAL_OPTIONS``)."""
     return {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
-
-
-def save_atomic(obj, path: str) -> None:
-    """torch.save to path + '.tmp', then os.replace (a reader never sees a partial file)."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _build_actor(cfg: dict, obs_dim: int, act_dim: int) -> tuple[Actor, RunningMeanStd]:
-    actor = Actor(obs_dim, act_dim, tuple(cfg["actor_hidden"]), cfg["init_noise_std"])
-    return actor, RunningMeanStd(obs_dim)
 
 
 class DeployPolicy(nn.Module):
@@ -563,10 +498,11 @@ class DeployPolicy(nn.Module):
 
 
 def load_policy(ckpt: dict, device="cpu"):
-    """Contract: checkpoint dict -> policy(obs (N, 48) float32 ndarray) -> action (N, 12) ndarray."""
-    cfg = ckpt["args"]
-    obs_dim, act_dim = ckpt["obs_dim"], ckpt["act_dim"]
-    actor, rms = _build_actor(cfg, obs_dim, act_dim)
+    """Contract: checkpoint dict -> policy(obs (N, 48) float32 ndarray) -> action (N, 12) ndarray;
+    ``policy.module`` is the ``nn.Module`` (what ``export_policy.py`` exports)."""
+    cfg, obs_dim = ckpt["args"], ckpt["obs_dim"]
+    actor = Actor(obs_dim, ckpt["act_dim"], tuple(cfg["actor_hidden"]), cfg["init_noise_std"])
+    rms = RunningMeanStd(obs_dim)
     actor.load_state_dict(ckpt["actor"])
     rms.load_state_dict(ckpt["obs_rms"])
     pol = DeployPolicy(actor, rms, cfg["norm_obs"]).to(device).eval()
@@ -580,190 +516,20 @@ def load_policy(ckpt: dict, device="cpu"):
     return policy
 
 
-def export_policy(ckpt: dict, venv, out_dir: str) -> dict:
-    """TorchScript (+ ONNX when torch's exporter and `onnx` are installed) and a deployment JSON."""
-    os.makedirs(out_dir, exist_ok=True)
-    pol = load_policy(ckpt).module.cpu().eval()
-    example = torch.zeros(1, ckpt["obs_dim"])
-    ts_path = os.path.join(out_dir, "policy.pt")
-    torch.jit.save(torch.jit.trace(pol, example), ts_path)
-    written = {"torchscript": ts_path}
-    try:
-        import onnx  # noqa: F401  (the exporter needs it; not a project dependency)
-        onnx_path = os.path.join(out_dir, "policy.onnx")
-        torch.onnx.export(pol, (example,), onnx_path, input_names=["obs"], output_names=["action"],
-                          dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}})
-        written["onnx"] = onnx_path
-    except Exception as exc:  # missing package or exporter: say so, keep the TorchScript
-        written["onnx"] = None
-        written["onnx_skipped"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-
-    def arr(x):
-        return np.asarray(x, dtype=np.float64).tolist()
-
-    scales = {k: (arr(v) if np.ndim(v) else float(v)) for k, v in dict(venv.obs_scales).items()}
-    meta = {
-        "script": SCRIPT, "env_id": ENV_ID, "global_step": int(ckpt["global_step"]),
-        "method": ckpt["args"]["method"],
-        "obs_dim": int(venv.obs_dim), "act_dim": int(venv.act_dim),
-        "obs_layout": [
-            {"name": "base_lin_vel", "slice": [0, 3], "scale": "obs_scales.lin_vel"},
-            {"name": "base_ang_vel", "slice": [3, 6], "scale": "obs_scales.ang_vel"},
-            {"name": "projected_gravity", "slice": [6, 9], "scale": 1.0},
-            {"name": "command_vx_vy_wz", "slice": [9, 12], "scale": "obs_scales.command"},
-            {"name": "dof_pos_minus_default", "slice": [12, 24], "scale": "obs_scales.dof_pos"},
-            {"name": "dof_vel", "slice": [24, 36], "scale": "obs_scales.dof_vel"},
-            {"name": "last_action", "slice": [36, 48], "scale": 1.0},
-        ],
-        "joint_order": list(getattr(venv, "joint_names", ["FL_hip", "FL_thigh", "FL_calf", "FR_hip", "FR_thigh", "FR_calf",
-                                                       "RL_hip", "RL_thigh", "RL_calf", "RR_hip", "RR_thigh", "RR_calf"])),
-        "obs_scales": scales,
-        "default_dof_pos": arr(venv.default_dof_pos),
-        "kp": arr(venv.kp), "kd": arr(venv.kd), "action_scale": arr(venv.action_scale),
-        "torque_limits": arr(venv.torque_limits), "dt": float(venv.dt),
-        "control": "q_target = default_dof_pos + action_scale * action; tau = clip(kp (q_target - q) - kd qd, +-torque_limits)",
-        "normaliser_included": True,
-        "files": {k: (os.path.basename(v) if isinstance(v, str) and k != "onnx_skipped" else v) for k, v in written.items()},
-    }
-    with open(os.path.join(out_dir, "policy.json"), "w") as f:
-        json.dump(meta, f, indent=2)
-    return meta
-
-
-# ============================================================================================
-# Evaluation protocols (Section 4.2, in simulation)
-# ============================================================================================
-
-def _eval_env(args: Args, n: int, seed: int, command):
-    from envs.go2 import Go2VecEnv
-    return Go2VecEnv(num_envs=n, seed=seed, energy=args.energy, fixed_command=command,
-                     domain_randomization=False, obs_noise=False)
-
-
 def evaluate(policy, args: Args, seed: int) -> dict:
-    """Standing, walking and return protocols with the deterministic policy; returns flat metrics.
-
-    * standing: zero command; ``stand_burnin_s`` unmeasured, then ``stand_seconds`` measured:
-      mean sum|tau| per step, mean mechanical power, success = no fall and the whole window
-      measured (the env's episode clock is restarted after the burn-in, so 20 s fit);
-    * walking: command (walk_speed, 0, 0); ``walk_startup_s`` unmeasured, then measured until
-      the base covered ``walk_distance`` in x from where the measurement began (time limit
-      2 x distance / speed), then ``walk_slowdown_s`` at zero command, unmeasured. Success =
-      no fall, distance covered in time, mean speed within 20 % of the command; speed error =
-      |mean v_x - walk_speed| over the measured part;
-    * return: one full episode per robot with the env's own SaW command sampling.
-    A robot that falls (episode ends) is marked failed and no longer measured.
-    """
-    n = args.eval_episodes
-    out = {}
-    # ---- standing ----
-    venv = _eval_env(args, n, seed, (0.0, 0.0, 0.0))
-    dt = float(venv.dt)
-    obs = venv.reset()
-    fell = np.zeros(n, bool)        # terminated (fall / base contact) at any time: failure
-    measuring = np.ones(n, bool)    # still inside its own episode (a reset ends the measurement)
-    tau, powr, cnt = np.zeros(n), np.zeros(n), np.zeros(n)
-    burn, meas = int(round(args.stand_burnin_s / dt)), int(round(args.stand_seconds / dt))
-    for t in range(burn + meas):
-        if t == burn:
-            venv.restart_episode_clock()
-        obs, _, term, trunc, info = venv.step(policy(obs))
-        fell |= term & measuring
-        if t >= burn:
-            m = measuring & ~term
-            tau += np.where(m, info["energy_abs_torque"], 0.0)
-            powr += np.where(m, info["energy_mech_power"], 0.0)
-            cnt += m
-        measuring &= ~(term | trunc)
-    c = np.maximum(cnt, 1)
-    out.update({"stand/torque": float(np.mean(tau / c)), "stand/power": float(np.mean(powr / c)),
-                "stand/success": float(np.mean(~fell & (cnt >= meas)))})
-    # ---- walking ----
-    venv = _eval_env(args, n, seed + 1, (args.walk_speed, 0.0, 0.0))
-    obs = venv.reset()
-    fell = np.zeros(n, bool)
-    measuring = np.ones(n, bool)
-    startup = int(round(args.walk_startup_s / dt))
-    limit = int(math.ceil(2 * args.walk_distance / args.walk_speed / dt))
-    tau, powr, cnt = np.zeros(n), np.zeros(n), np.zeros(n)
-    x0 = np.zeros(n)
-    dist = np.zeros(n)
-    reached = np.zeros(n, bool)
-    for t in range(startup + limit):
-        if t == startup:
-            x0 = venv.base_pos()[:, 0].copy()
-        obs, _, term, trunc, info = venv.step(policy(obs))
-        fell |= term & measuring
-        ended = term | trunc
-        if t >= startup:
-            m = measuring & ~ended & ~reached
-            tau += np.where(m, info["energy_abs_torque"], 0.0)
-            powr += np.where(m, info["energy_mech_power"], 0.0)
-            cnt += m
-            dist = np.where(m, venv.base_pos()[:, 0] - x0, dist)
-            reached |= m & (dist >= args.walk_distance)
-        measuring &= ~ended
-        if not (measuring & ~reached).any():
-            break
-    speed = dist / np.maximum(cnt, 1) / dt
-    venv.set_command(np.zeros(3))
-    for _ in range(int(round(args.walk_slowdown_s / dt))):  # slow-down: unmeasured, a fall still fails
-        obs, _, term, trunc, info = venv.step(policy(obs))
-        fell |= term & measuring
-        measuring &= ~(term | trunc)
-    speed_err = np.abs(speed - args.walk_speed)
-    success = ~fell & reached & (speed_err <= 0.2 * args.walk_speed)
-    c = np.maximum(cnt, 1)
-    out.update({"walk/torque": float(np.mean(tau / c)), "walk/power": float(np.mean(powr / c)),
-                "walk/success": float(success.mean()), "walk/no_fall": float(np.mean(~fell)),
-                "walk/distance": float(np.mean(np.clip(dist, 0.0, args.walk_distance))),
-                "walk/speed_error": float(np.mean(speed_err))})
-    # ---- return: one full episode per robot, the env's own commands ----
-    from envs.go2 import Go2VecEnv
-    venv = Go2VecEnv(num_envs=n, seed=seed + 2, energy=args.energy, fixed_command=None,
-                     domain_randomization=False, obs_noise=False)
-    obs = venv.reset()
-    got = np.zeros(n, bool)
-    ret, length, energy = np.zeros(n), np.zeros(n), np.zeros(n)
-    while not got.all():
-        obs, _, _, _, info = venv.step(policy(obs))
-        new = info["_episode"] & ~got
-        ret[new] = info["episode"]["r"][new]
-        length[new] = info["episode"]["l"][new]
-        energy[new] = info["episode"]["e"][new]
-        got |= new
-    out.update({"return": float(ret.mean()), "length": float(length.mean()), "energy": float(energy.mean()),
-                "energy_per_step": float(np.mean(energy / np.maximum(length, 1)))})
-    return out
-
-
-def format_eval(m: dict, step: int) -> str:
-    rows = [("standing", m["stand/torque"], m["stand/power"], f"{m['stand/success']:.2f}", "-", "-"),
-            ("walking", m["walk/torque"], m["walk/power"], f"{m['walk/success']:.2f}",
-             f"{m['walk/distance']:.2f}", f"{m['walk/speed_error']:.3f}")]
-    s = [f"evaluation at step {step}: return {m['return']:.2f}, length {m['length']:.0f}, energy/step {m['energy_per_step']:.2f}",
-         f"{'protocol':<9} | {'sum|tau| (Nm)':>13} | {'power (W)':>9} | {'success':>7} | {'dist (m)':>8} | {'speed err':>9}",
-         "-" * 72]
-    s += [f"{r[0]:<9} | {r[1]:>13.3f} | {r[2]:>9.3f} | {r[3]:>7} | {r[4]:>8} | {r[5]:>9}" for r in rows]
-    return "\n".join(s)
+    """The standing, walking and return protocols (``envs.go2_protocols``; randomisation and
+    noise off) with the deterministic policy; flat metrics."""
+    from envs.go2_protocols import ProtocolConfig, run_protocols
+    cfg = ProtocolConfig(robots=args.eval_episodes, energy=args.energy, stand_burnin_s=args.stand_burnin_s,
+                         stand_seconds=args.stand_seconds, walk_speed=args.walk_speed,
+                         walk_distance=args.walk_distance, walk_startup_s=args.walk_startup_s,
+                         walk_slowdown_s=args.walk_slowdown_s)
+    return run_protocols(policy, cfg, seed)
 
 
 # ============================================================================================
-# Training
+# Training: learner, rollout, update steps, the loop
 # ============================================================================================
-
-def env_state(venv) -> dict:
-    """Full simulator state for an exact resume (``Go2VecEnv.get_state``)."""
-    return venv.get_state()
-
-
-def restore_env(venv, st: dict) -> None:
-    """Inverse of :func:`env_state` on a freshly built env of the same size and options."""
-    try:
-        venv.set_state(st)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-
 
 def torque_term(info, venv) -> np.ndarray:
     """-||tau||^2 (times the env's dt reward scaling) at weight 1: the env reports the torque
@@ -772,351 +538,324 @@ def torque_term(info, venv) -> np.ndarray:
     return np.asarray(info["reward_terms"]["torque"], dtype=np.float64) / w
 
 
-def main(args: Args) -> str:
-    from torch.utils.tensorboard import SummaryWriter
-    from envs.go2 import Go2VecEnv, load_demos
+class Learner:
+    """The networks and their optimisers (what a checkpoint holds besides the env and the RNGs)."""
 
+    PARTS = ("actor", "critics", "disc", "obs_rms", "actor_opt", "critic_opt", "disc_opt")
+
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, demos, k: int, device):
+        frames = torch.as_tensor(np.asarray(demos.frames), dtype=torch.float32)
+        amp_mean, amp_std = torch.cat([frames.mean(0)] * 2), torch.cat([frames.std(0).clamp_min(1e-3)] * 2)
+        self.actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_noise_std).to(device)
+        self.critics = Critics(obs_dim, args.critic_hidden, k, args.separate_critics).to(device)
+        self.disc = Discriminator(frames.shape[1], args.disc_hidden, amp_mean, amp_std).to(device)
+        self.obs_rms = RunningMeanStd(obs_dim).to(device)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate, eps=1e-5)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=args.learning_rate, eps=1e-5)
+        self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=args.disc_learning_rate, eps=1e-5)
+        self.actor_params = list(self.actor.parameters())
+        self.norm_obs = args.norm_obs
+
+    def normalize(self, raw: torch.Tensor) -> torch.Tensor:
+        return self.obs_rms(raw) if self.norm_obs else raw
+
+    @property
+    def lr(self) -> float:
+        return self.actor_opt.param_groups[0]["lr"]
+
+    def set_lr(self, lr: float) -> None:
+        for opt in (self.actor_opt, self.critic_opt):
+            for g in opt.param_groups:
+                g["lr"] = lr
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k).state_dict() for k in self.PARTS}
+
+    def load_state_dict(self, d: dict) -> None:
+        for k in self.PARTS:
+            getattr(self, k).load_state_dict(d[k])
+
+
+class Rollout:
+    """One rollout's storage, (T, N, ...) tensors."""
+
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, k: int, amp_dim: int, device):
+        def z(*shape, dtype=torch.float32):
+            return torch.zeros(args.num_steps, args.num_envs, *shape, dtype=dtype, device=device)
+        self.obs, self.act, self.logp, self.val, self.final_val = z(obs_dim), z(act_dim), z(), z(k), z(k)
+        self.term, self.trunc = z(dtype=torch.bool), z(dtype=torch.bool)
+        self.task, self.energy, self.torque, self.amp_s, self.amp_s2 = z(), z(), z(), z(amp_dim), z(amp_dim)
+
+
+def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, global_step: int, progress):
+    """``num_steps`` steps of every env with the stochastic policy into ``buf``.
+    Returns (obs, amp_prev, V(last obs), episode statistics of the episodes that ended)."""
+    dev, eps = buf.obs.device, {"r": [], "l": [], "e": [], "physics_resets": 0}
+    for t in range(args.num_steps):
+        raw = torch.as_tensor(obs, dtype=torch.float32, device=dev)
+        if args.norm_obs:
+            L.obs_rms.update(raw)
+        o = L.normalize(raw)
+        with torch.no_grad():
+            d = L.actor.dist(o)
+            a = d.sample()
+            buf.logp[t], buf.val[t] = d.log_prob(a).sum(-1), L.critics(o)
+        buf.obs[t], buf.act[t] = o, a
+        obs, rew, term, trunc, info = venv.step(a.cpu().numpy())
+        buf.amp_s[t] = torch.as_tensor(amp_prev, device=dev)
+        buf.amp_s2[t] = torch.as_tensor(np.asarray(info["amp_obs"], dtype=np.float32), device=dev)
+        amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
+        buf.task[t] = torch.as_tensor(rew, dtype=torch.float32, device=dev)
+        buf.energy[t] = torch.as_tensor(info["energy"], dtype=torch.float32, device=dev)
+        if args.method == "penalty":
+            buf.torque[t] = torch.as_tensor(torque_term(info, venv), dtype=torch.float32, device=dev)
+        buf.term[t], buf.trunc[t] = torch.as_tensor(term, device=dev), torch.as_tensor(trunc, device=dev)
+        done = np.asarray(term) | np.asarray(trunc)
+        if done.any():  # truncation bootstraps from the old episode's last observation
+            fo = torch.as_tensor(info["final_obs"][done], dtype=torch.float32, device=dev)
+            with torch.no_grad():
+                buf.final_val[t, torch.as_tensor(done, device=dev)] = L.critics(L.normalize(fo))
+        msk = np.asarray(info["_episode"])
+        for k in ("r", "l", "e"):
+            eps[k] += list(np.asarray(info["episode"][k])[msk])
+        eps["physics_resets"] += int(np.sum(info["physics_unstable"]))
+        global_step += args.num_envs
+        progress.update(global_step, **({"return": float(np.mean(eps["r"])), "energy": float(
+            np.sum(eps["e"]) / max(np.sum(eps["l"]), 1))} if eps["r"] else {}))
+    with torch.no_grad():
+        last_v = L.critics(L.normalize(torch.as_tensor(obs, dtype=torch.float32, device=dev)))
+    return obs, amp_prev, last_v, eps
+
+
+def flat_grads(losses, params) -> list[torch.Tensor]:
+    out = []
+    for k, lk in enumerate(losses):
+        gk = torch.autograd.grad(lk, params, retain_graph=k < len(losses) - 1, allow_unused=True)
+        out.append(torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1) for g, p in zip(gk, params)]))
+    return out
+
+
+def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> dict:
+    """One clipped-surrogate step of the policy on minibatch ``mb``; returns its logged values.
+    PEGrad/pegrad-chain hand the projected combination of the objectives' gradients to Adam."""
+    d = L.actor.dist(mb["obs"])
+    newlogp = d.log_prob(mb["act"]).sum(-1)
+    entropy = d.entropy().sum(-1).mean()
+    logratio = newlogp - mb["logp"]
+    ratio = logratio.exp()
+    with torch.no_grad():
+        out = {"approx_kl": ((ratio - 1) - logratio).mean(), "clipfrac": ((ratio - 1.0).abs() > args.clip_coef).float().mean()}
+    adv, signs = mb["adv"], torch.tensor([-1.0 if o == "energy" else 1.0 for o in objs], device=ratio.device)
+    if args.method == "lambda":
+        adv, signs = scalarised_advantage(adv, args.lam, reward_dt, args.energy_scale).unsqueeze(-1), signs[:1]
+    if args.norm_adv:
+        adv = (adv - adv.mean(0)) / (adv.std(0) + 1e-8)
+    adv = adv * signs  # every surrogate is maximised (energy's advantage enters negated)
+    r_ = ratio.unsqueeze(-1)
+    pg = torch.max(-adv * r_, -adv * r_.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean(0)
+    top_loss = pg[0] - args.ent_coef * entropy
+    K = len(objs)
+    out.update({f"policy_loss_{objs[k] if pg.shape[0] == K else 'scalarised'}": pg[k].detach() for k in range(pg.shape[0])})
+    out["entropy"] = entropy.detach()
+
+    # ALGO LOGIC: the objectives' gradients over the policy parameters, projected (Algorithm 1)
+    L.actor_opt.zero_grad(set_to_none=False)
+    if args.method in ("pegrad", "pegrad-chain"):
+        flat = flat_grads([top_loss] + [pg[k] for k in range(1, K)], L.actor_params)
+        if K == 2:
+            update, st = pegrad_project(flat[0], flat[1])
+            out.update({"pegrad/cos_gr_ge": st["cos"], "pegrad/norm_gr": st["norm_gr"], "pegrad/norm_ge": st["norm_ge"],
+                        "pegrad/norm_ge_perp": st["norm_ge_perp"], "pegrad/rescale_frac": st["rescaled"]})
+        else:
+            update, _, dg = chain_project(torch.stack(flat))
+            out["pegrad/norm_gr"] = dg["norms"][0]
+            for k in range(1, K):
+                out.update({f"pegrad/cos_{objs[0]}_{objs[k]}": dg["cos_to_top"][k], f"pegrad/norm_{objs[k]}": dg["norms"][k],
+                            f"pegrad/norm_{objs[k]}_perp": dg["perp_norms"][k],
+                            f"pegrad/rescale_frac_{objs[k]}": dg["rescaled"][k]})
+            out.update({"pegrad/cos_gr_ge": dg["cos_to_top"][K - 1], "pegrad/norm_ge": dg["norms"][K - 1],
+                        "pegrad/norm_ge_perp": dg["perp_norms"][K - 1], "pegrad/rescale_frac": dg["rescaled"][K - 1]})
+        off = 0
+        for p in L.actor_params:
+            p.grad = update[off:off + p.numel()].view_as(p).clone()
+            off += p.numel()
+    else:
+        top_loss.backward()
+    nn.utils.clip_grad_norm_(L.actor_params, args.max_grad_norm)
+    out["skipped_updates"] = float(not run_harness.step_if_finite(L.actor_opt, L.actor_params))
+    return out
+
+
+def update_critics(L: Learner, args: Args, mb: dict, objs) -> dict:
+    """Clipped value loss of every objective on minibatch ``mb``; returns the losses."""
+    newv = L.critics(mb["obs"])
+    if args.clip_vloss:
+        v_clip = mb["val"] + (newv - mb["val"]).clamp(-args.clip_coef, args.clip_coef)
+        v_loss = 0.5 * torch.max((newv - mb["ret"]) ** 2, (v_clip - mb["ret"]) ** 2).mean(0)
+    else:
+        v_loss = 0.5 * ((newv - mb["ret"]) ** 2).mean(0)
+    L.critic_opt.zero_grad()
+    (args.vf_coef * v_loss.sum()).backward()
+    nn.utils.clip_grad_norm_(L.critics.parameters(), args.max_grad_norm)
+    skipped = not run_harness.step_if_finite(L.critic_opt)
+    return {**{f"value_loss_{o}": v_loss[k].detach() for k, o in enumerate(objs)}, "skipped_updates": float(skipped)}
+
+
+def update_disc(L: Learner, args: Args, pol_s, pol_s2, demo_s, demo_s2) -> dict:
+    """One discriminator step: demonstration pairs against the policy's transitions."""
+    f = lambda x: torch.as_tensor(x, dtype=torch.float32, device=pol_s.device)  # noqa: E731
+    d_loss, dd = discriminator_loss(L.disc, f(demo_s), f(demo_s2), pol_s, pol_s2, args.disc_grad_penalty)
+    L.disc_opt.zero_grad()
+    d_loss.backward()
+    skipped = not run_harness.step_if_finite(L.disc_opt)
+    return {"disc_loss": d_loss.detach(), **{f"disc_{k}": v for k, v in dd.items()}, "skipped_updates": float(skipped)}
+
+
+def adapt_lr(L: Learner, args: Args, approx_kl: float) -> None:
+    """legged_gym's adaptive schedule: lr / 1.5 above 2x the desired KL, x 1.5 below half of it."""
+    if args.desired_kl > 0:
+        if approx_kl > 2.0 * args.desired_kl:
+            L.set_lr(max(1e-5, L.lr / 1.5))
+        elif 0.0 < approx_kl < 0.5 * args.desired_kl:
+            L.set_lr(min(1e-2, L.lr * 1.5))
+
+
+def log_iteration(writer, step: int, stats: dict, buf: Rollout, style, L: Learner, eps: dict, totals: dict, times) -> str:
+    """TensorBoard scalars of one iteration; returns the console line."""
+    means = {k: torch.stack([torch.as_tensor(x, dtype=torch.float32) for x in v]).mean().item()
+             for k, v in stats.items()}
+    for k, v in means.items():
+        writer.add_scalar(k if k.startswith("pegrad/") else (f"disc/{k[5:]}" if k.startswith("disc_acc") else f"losses/{k}"), v, step)
+    acc = 0.5 * (means["disc_acc_demo"] + means["disc_acc_policy"])
+    sps = int(times["steps"] / max(times["train"], 1e-9))  # training only (evaluations excluded)
+    for tag, v in (("losses/skipped_updates", totals["skipped_updates"]), ("charts/physics_resets", totals["physics_resets"]),
+                   ("disc/accuracy", acc), ("charts/learning_rate", L.lr), ("charts/action_std", L.actor.log_std.exp().mean().item()),
+                   ("charts/style_reward", style.mean().item()), ("charts/task_reward", buf.task.mean().item()),
+                   ("charts/energy_per_step", buf.energy.mean().item()), ("charts/rollout_seconds", times["rollout"]),
+                   ("charts/update_seconds", times["update"]), ("charts/SPS", sps)):
+        writer.add_scalar(tag, v, step)
+    if eps["r"]:
+        for tag, v in (("episodic_return", np.mean(eps["r"])), ("episodic_length", np.mean(eps["l"])), ("episodic_energy", np.mean(eps["e"])),
+                       ("episodic_energy_per_step", np.mean(np.asarray(eps["e"]) / np.maximum(eps["l"], 1)))):
+            writer.add_scalar(f"charts/{tag}", float(v), step)
+    return (f"step {step} SPS {sps} (rollout {times['rollout']:.1f}s update {times['update']:.1f}s) "
+            f"task_r/step {buf.task.mean().item():.4f} style/step {style.mean().item():.4f} "
+            f"energy/step {buf.energy.mean().item():.2f} disc_acc {acc:.2f}"
+            + (f" ep_return {np.mean(eps['r']):.2f} ep_len {np.mean(eps['l']):.0f}" if eps["r"] else ""))
+
+
+def main(args: Args) -> str:
+    import envs
+    from envs.go2 import Go2VecEnv, load_demos
+    from envs.go2_protocols import format_protocols
+
+    args, ckpt = run_harness.resume_args(args, SCRIPT)
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
-    resume_ckpt = None
-    if args.resume is not None:
-        resume_ckpt = torch.load(os.path.join(args.resume, "checkpoints", "last.pt"), map_location="cpu",
-                                 weights_only=False)
-        run_dir = args.resume
-    else:
-        run_dir = args.run_dir or f"runs/{ENV_ID}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    os.makedirs(os.path.join(run_dir, "checkpoints"), exist_ok=True)
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-    # ---- env, demonstrations, networks ----
+    run_harness.seed_everything(args.seed, args.torch_deterministic)
+    device = run_harness.pick_device(args.cuda)
     venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, fixed_command=None,
                      domain_randomization=args.domain_randomization, obs_noise=args.obs_noise,
                      num_threads=args.env_threads)
-    # the style reward is scaled like every env reward term (the env multiplies them by dt)
-    reward_dt = float(getattr(venv, "reward_dt_scale", 1.0))
+    reward_dt = float(venv.reward_dt_scale)  # the style reward is scaled like every env reward term
     demos = load_demos(args.demo_path)
-    demo_rng = np.random.default_rng(args.seed + 12345)
-    shuffle_rng = np.random.default_rng(args.seed + 54321)
-    N, T, obs_dim, act_dim = args.num_envs, args.num_steps, int(venv.obs_dim), int(venv.act_dim)
-    amp_dim = int(np.asarray(demos.frames).shape[1])
+    demo_rng, shuffle_rng = np.random.default_rng(args.seed + 12345), np.random.default_rng(args.seed + 54321)
+    obs_dim, act_dim, amp_dim = venv.obs_dim, venv.act_dim, int(np.asarray(demos.frames).shape[1])
     objs = objectives(args.method)
-    K = len(objs)
-    signs = torch.tensor([-1.0 if o == "energy" else 1.0 for o in objs], device=device)
-
-    frames = torch.as_tensor(np.asarray(demos.frames), dtype=torch.float32)
-    amp_mean = torch.cat([frames.mean(0)] * 2)
-    amp_std = torch.cat([frames.std(0).clamp_min(1e-3)] * 2)
-    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_noise_std).to(device)
-    critics = Critics(obs_dim, args.critic_hidden, K, args.separate_critics).to(device)
-    disc = Discriminator(amp_dim, args.disc_hidden, amp_mean, amp_std).to(device)
-    obs_rms = RunningMeanStd(obs_dim).to(device)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
-    critic_opt = torch.optim.Adam(critics.parameters(), lr=args.learning_rate, eps=1e-5)
-    disc_opt = torch.optim.Adam(disc.parameters(), lr=args.disc_learning_rate, eps=1e-5)
-    actor_params = [p for p in actor.parameters()]
-    lr = args.learning_rate
-
-    batch_size = N * T
-    minibatch_size = batch_size // args.num_minibatches
-    num_iterations = args.total_timesteps // batch_size
-    global_step, iteration, last_eval_step, best_return = 0, 0, 0, -float("inf")
-
-    next_obs = venv.reset()
+    L = Learner(args, obs_dim, act_dim, demos, len(objs), device)
+    buf = Rollout(args, obs_dim, act_dim, len(objs), amp_dim, device)
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size, num_iterations = batch_size // args.num_minibatches, args.total_timesteps // batch_size
+    s = {"global_step": 0, "iteration": 0, "last_eval_step": 0, "best_return": -float("inf"),
+         "totals": {"skipped_updates": 0, "physics_resets": 0}}
+    next_obs, _ = venv.reset()
     amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
-    if resume_ckpt is not None:
-        c = resume_ckpt
-        actor.load_state_dict(c["actor"]); critics.load_state_dict(c["critics"]); disc.load_state_dict(c["disc"])
-        obs_rms.load_state_dict(c["obs_rms"])
-        actor_opt.load_state_dict(c["actor_opt"]); critic_opt.load_state_dict(c["critic_opt"])
-        disc_opt.load_state_dict(c["disc_opt"])
-        lr = c["lr"]
-        global_step, iteration, last_eval_step, best_return = c["global_step"], c["iteration"], c["last_eval_step"], c["best_return"]
-        restore_env(venv, c["env_state"])
-        next_obs, amp_prev = c["next_obs"], c["amp_prev"]
-        demo_rng.bit_generator.state = c["demo_rng"]
-        shuffle_rng.bit_generator.state = c["shuffle_rng"]
-        random.setstate(c["py_rng"]); np.random.set_state(c["np_rng"]); torch.set_rng_state(c["torch_rng"])
-        if device.type == "cuda" and c.get("cuda_rng") is not None:
-            torch.cuda.set_rng_state_all(c["cuda_rng"])
-        print(f"resumed {run_dir} at step {global_step} (iteration {iteration})")
-
-    # on resume, drop what a crashed session logged past the checkpoint (everything logged at the
-    # checkpoint's own step came before the checkpoint was written, so it stays)
-    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if resume_ckpt is not None else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    if ckpt is not None:
+        L.load_state_dict(ckpt)
+        s = {k: ckpt[k] for k in s}
+        venv = envs.restore_env(venv, ckpt["env_state"])
+        next_obs, amp_prev = ckpt["next_obs"], ckpt["amp_prev"]
+        run_harness.set_rng_state(ckpt["rng"], device, demo=demo_rng, shuffle=shuffle_rng)
+    writer = run_harness.open_run(args, f"runs/{ENV_ID}__{args.exp_name}__{args.seed}__{int(time.time())}",
+                                  s["global_step"], ckpt is not None, device)
+    progress = run_harness.Progress(num_iterations * batch_size, s["global_step"], print_every=10 ** 18)
 
     def checkpoint(path: str) -> dict:
-        ck = {"script": SCRIPT, "args": asdict(args), "global_step": global_step, "iteration": iteration,
-              "env_id": ENV_ID, "env_options": env_options(args), "obs_dim": obs_dim, "act_dim": act_dim,
-              "objectives": objs, "actor": actor.state_dict(), "critics": critics.state_dict(),
-              "disc": disc.state_dict(), "obs_rms": obs_rms.state_dict(), "actor_opt": actor_opt.state_dict(),
-              "critic_opt": critic_opt.state_dict(), "disc_opt": disc_opt.state_dict(), "lr": lr,
-              "last_eval_step": last_eval_step, "best_return": best_return,
-              "env_state": env_state(venv), "next_obs": next_obs, "amp_prev": amp_prev,
-              "demo_rng": demo_rng.bit_generator.state, "shuffle_rng": shuffle_rng.bit_generator.state,
-              "py_rng": random.getstate(), "np_rng": np.random.get_state(), "torch_rng": torch.get_rng_state(),
-              "cuda_rng": torch.cuda.get_rng_state_all() if device.type == "cuda" else None}
-        save_atomic(ck, path)
+        ck = {"script": SCRIPT, "resumable": True, "args": asdict(args), **s, "env_id": ENV_ID,
+              "env_options": env_options(args), "obs_dim": obs_dim, "act_dim": act_dim, "objectives": objs,
+              **L.state_dict(), "env_state": envs.env_state(venv), "next_obs": next_obs, "amp_prev": amp_prev,
+              "rng": run_harness.rng_state(device, demo=demo_rng, shuffle=shuffle_rng)}
+        run_harness.save_atomic(ck, path)
         return ck
 
-    eval_time = 0.0
+    times = {"steps": 0, "train": 0.0}
 
     def run_eval(step: int) -> None:
-        nonlocal best_return, eval_time
-        t0 = time.time()
-        pol = load_policy({"args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim,
-                           "actor": actor.state_dict(), "obs_rms": obs_rms.state_dict()}, device)
+        pol = load_policy({"args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim, **L.state_dict()}, device)
         m = evaluate(pol, args, seed=args.seed + 1000)
-        print(format_eval(m, step), flush=True)
-        for k in ("return", "energy", "energy_per_step", "length"):
+        progress.write(format_protocols(m, step))
+        for k in ("return", "energy", "energy_per_step", "length", *(k for k in m if "/" in k)):
             writer.add_scalar(f"eval/{k}", m[k], step)
-        for k, v in m.items():
-            if "/" in k:
-                writer.add_scalar(f"eval/{k}", v, step)
-        if m["return"] > best_return:
-            best_return = m["return"]
-            checkpoint(os.path.join(run_dir, "checkpoints", "best.pt"))
-        eval_time += time.time() - t0
+        if m["return"] > s["best_return"]:
+            s["best_return"] = m["return"]
+            checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"))
 
-    # rollout storage
-    obs_buf = torch.zeros(T, N, obs_dim, device=device)
-    act_buf = torch.zeros(T, N, act_dim, device=device)
-    logp_buf = torch.zeros(T, N, device=device)
-    val_buf = torch.zeros(T, N, K, device=device)
-    finalval_buf = torch.zeros(T, N, K, device=device)
-    term_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
-    trunc_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
-    task_buf = torch.zeros(T, N, device=device)
-    energy_buf = torch.zeros(T, N, device=device)
-    torque_buf = torch.zeros(T, N, device=device)
-    amp_s_buf = torch.zeros(T, N, amp_dim, device=device)
-    amp_s2_buf = torch.zeros(T, N, amp_dim, device=device)
-
-    start_time, start_step = time.time(), global_step
     ck_every = max(args.checkpoint_every, 1)
-    while iteration < num_iterations:
-        iteration += 1
+    while s["iteration"] < num_iterations:
+        s["iteration"] += 1
         if args.anneal_lr:
-            lr = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
-        for opt in (actor_opt, critic_opt):
-            for g in opt.param_groups:
-                g["lr"] = lr
-        ep_r, ep_l, ep_e = [], [], []
-
-        # ---------------- rollout ----------------
-        t_roll = time.time()
-        for step in range(T):
-            global_step += N
-            raw = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
-            if args.norm_obs:
-                obs_rms.update(raw)
-            o = obs_rms(raw) if args.norm_obs else raw
-            with torch.no_grad():
-                d = actor.dist(o)
-                a = d.sample()
-                logp_buf[step] = d.log_prob(a).sum(-1)
-                val_buf[step] = critics(o)
-            obs_buf[step], act_buf[step] = o, a
-            next_obs, rew, term, trunc, info = venv.step(a.cpu().numpy())
-            amp_s_buf[step] = torch.as_tensor(amp_prev, device=device)
-            amp_s2_buf[step] = torch.as_tensor(np.asarray(info["amp_obs"], dtype=np.float32), device=device)
-            amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
-            task_buf[step] = torch.as_tensor(rew, dtype=torch.float32, device=device)
-            energy_buf[step] = torch.as_tensor(info["energy"], dtype=torch.float32, device=device)
-            if args.method == "penalty":
-                torque_buf[step] = torch.as_tensor(torque_term(info, venv), dtype=torch.float32, device=device)
-            term_t = torch.as_tensor(term, device=device)
-            trunc_t = torch.as_tensor(trunc, device=device)
-            term_buf[step], trunc_buf[step] = term_t, trunc_t
-            done = np.asarray(term) | np.asarray(trunc)
-            if done.any():  # truncation bootstraps from the old episode's last observation
-                fo = torch.as_tensor(info["final_obs"][done], dtype=torch.float32, device=device)
-                with torch.no_grad():
-                    finalval_buf[step, torch.as_tensor(done, device=device)] = critics(obs_rms(fo) if args.norm_obs else fo)
-            if "_episode" in info and np.any(info["_episode"]):
-                msk = np.asarray(info["_episode"])
-                ep_r += list(np.asarray(info["episode"]["r"])[msk]); ep_l += list(np.asarray(info["episode"]["l"])[msk])
-                ep_e += list(np.asarray(info["episode"]["e"])[msk])
+            L.set_lr((1.0 - (s["iteration"] - 1.0) / num_iterations) * args.learning_rate)
+        t0 = time.time()
+        next_obs, amp_prev, last_v, eps = collect_rollout(venv, L, args, buf, next_obs, amp_prev, s["global_step"], progress)
+        s["global_step"] += batch_size
+        t1 = time.time()
+        # ALGO LOGIC: style reward, per-objective rewards, GAE, then PPO epochs over minibatches
         with torch.no_grad():
-            raw = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
-            last_v = critics(obs_rms(raw) if args.norm_obs else raw)
-        nextval_buf = bootstrap_values(val_buf, finalval_buf, last_v, term_buf | trunc_buf)
-
-        t_roll = time.time() - t_roll
-        t_upd = time.time()
-        # ---------------- style reward, objectives, GAE ----------------
-        with torch.no_grad():
-            logits = disc(amp_s_buf.reshape(-1, amp_dim), amp_s2_buf.reshape(-1, amp_dim)).reshape(T, N)
-            style_buf = args.style_coef * reward_dt * style_reward(logits, args.style_eps)
-        rewards = objective_rewards(args.method, task_buf, style_buf, energy_buf, torque_buf, args)
-        adv, ret = gae(rewards, val_buf, nextval_buf, term_buf, trunc_buf, args.gamma, args.gae_lambda)
-
-        b_obs, b_act, b_logp = obs_buf.reshape(-1, obs_dim), act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
-        b_adv, b_ret, b_val = adv.reshape(-1, K), ret.reshape(-1, K), val_buf.reshape(-1, K)
-        b_amp_s, b_amp_s2 = amp_s_buf.reshape(-1, amp_dim), amp_s2_buf.reshape(-1, amp_dim)
-
-        # ---------------- PPO update ----------------
+            logits = L.disc(buf.amp_s.reshape(-1, amp_dim), buf.amp_s2.reshape(-1, amp_dim)).reshape(buf.task.shape)
+            style = args.style_coef * reward_dt * style_reward(logits, args.style_eps)
+        rewards = objective_rewards(args.method, buf.task, style, buf.energy, buf.torque, args)
+        nextval = bootstrap_values(buf.val, buf.final_val, last_v, buf.term | buf.trunc)
+        adv, ret = gae(rewards, buf.val, nextval, buf.term, buf.trunc, args.gamma, args.gae_lambda)
+        b = {"obs": buf.obs.reshape(batch_size, -1), "act": buf.act.reshape(batch_size, -1), "logp": buf.logp.reshape(-1),
+             "adv": adv.reshape(batch_size, -1), "ret": ret.reshape(batch_size, -1), "val": buf.val.reshape(batch_size, -1)}
+        amp_s, amp_s2 = buf.amp_s.reshape(-1, amp_dim), buf.amp_s2.reshape(-1, amp_dim)
         stats = {}
-
-        def acc(name, v):
-            stats.setdefault(name, []).append(v.detach() if torch.is_tensor(v) else torch.tensor(float(v)))
-
         for epoch in range(args.update_epochs):
             perm = torch.as_tensor(shuffle_rng.permutation(batch_size), device=device)
             for start in range(0, batch_size, minibatch_size):
-                mb = perm[start:start + minibatch_size]
-                d = actor.dist(b_obs[mb])
-                newlogp = d.log_prob(b_act[mb]).sum(-1)
-                entropy = d.entropy().sum(-1).mean()
-                logratio = newlogp - b_logp[mb]
-                ratio = logratio.exp()
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1) - logratio).mean()
-                    acc("approx_kl", approx_kl)
-                    acc("clipfrac", ((ratio - 1.0).abs() > args.clip_coef).float().mean())
-                a_mb = b_adv[mb]
-                if args.method == "lambda":
-                    a_mb = scalarised_advantage(a_mb, args.lam, reward_dt, args.energy_scale).unsqueeze(-1)
-                    sg = torch.ones(1, device=device)
-                else:
-                    sg = signs
-                if args.norm_adv:
-                    a_mb = (a_mb - a_mb.mean(0)) / (a_mb.std(0) + 1e-8)
-                a_mb = a_mb * sg  # every surrogate is maximised (energy's advantage enters negated)
-                r_ = ratio.unsqueeze(-1)
-                pg_losses = torch.max(-a_mb * r_, -a_mb * r_.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean(0)
-                top_loss = pg_losses[0] - args.ent_coef * entropy
-                for k in range(pg_losses.shape[0]):
-                    acc(f"policy_loss_{objs[k] if pg_losses.shape[0] == K else 'scalarised'}", pg_losses[k])
-                acc("entropy", entropy)
-
-                actor_opt.zero_grad(set_to_none=False)
-                if args.method in ("pegrad", "pegrad-chain"):
-                    losses = [top_loss] + [pg_losses[k] for k in range(1, K)]
-                    flat = []
-                    for k, lk in enumerate(losses):
-                        gk = torch.autograd.grad(lk, actor_params, retain_graph=k < K - 1, allow_unused=True)
-                        flat.append(torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
-                                               for g, p in zip(gk, actor_params)]))
-                    if K == 2:
-                        update, _, dg = pegrad_project(flat[0], flat[1])
-                        for name in ("cos_gr_ge", "norm_gr", "norm_ge", "norm_ge_perp"):
-                            acc(f"pegrad/{name}", dg[name])
-                        acc("pegrad/rescale_frac", dg["rescaled"])
-                    else:
-                        update, _, dg = chain_project(torch.stack(flat))
-                        acc("pegrad/norm_gr", dg["norms"][0])
-                        for k in range(1, K):
-                            acc(f"pegrad/cos_{objs[0]}_{objs[k]}", dg["cos_to_top"][k])
-                            acc(f"pegrad/norm_{objs[k]}", dg["norms"][k])
-                            acc(f"pegrad/norm_{objs[k]}_perp", dg["perp_norms"][k])
-                            acc(f"pegrad/rescale_frac_{objs[k]}", dg["rescaled"][k])
-                        acc("pegrad/cos_gr_ge", dg["cos_to_top"][K - 1])
-                        acc("pegrad/norm_ge", dg["norms"][K - 1])
-                        acc("pegrad/norm_ge_perp", dg["perp_norms"][K - 1])
-                        acc("pegrad/rescale_frac", dg["rescaled"][K - 1])
-                    off = 0
-                    for p in actor_params:
-                        n_ = p.numel()
-                        p.grad = update[off:off + n_].view_as(p).clone()
-                        off += n_
-                else:
-                    top_loss.backward()
-                nn.utils.clip_grad_norm_(actor_params, args.max_grad_norm)
-                actor_opt.step()
-
-                # critics: clipped value loss per objective
-                newv = critics(b_obs[mb])
-                if args.clip_vloss:
-                    v_clip = b_val[mb] + (newv - b_val[mb]).clamp(-args.clip_coef, args.clip_coef)
-                    v_loss = 0.5 * torch.max((newv - b_ret[mb]) ** 2, (v_clip - b_ret[mb]) ** 2).mean(0)
-                else:
-                    v_loss = 0.5 * ((newv - b_ret[mb]) ** 2).mean(0)
-                critic_opt.zero_grad()
-                (args.vf_coef * v_loss.sum()).backward()
-                nn.utils.clip_grad_norm_(critics.parameters(), args.max_grad_norm)
-                critic_opt.step()
-                for k in range(K):
-                    acc(f"value_loss_{objs[k]}", v_loss[k])
-
-                # discriminator: one step per learning step
+                mb = {k: v[perm[start:start + minibatch_size]] for k, v in b.items()}
+                a_out = update_actor(L, args, mb, objs, reward_dt)
+                c_out = update_critics(L, args, mb, objs)
                 pi = torch.as_tensor(shuffle_rng.integers(0, batch_size, args.disc_batch_size), device=device)
-                ds, ds2 = demos.sample_pairs(args.disc_batch_size, demo_rng)
-                d_loss, dd = discriminator_loss(
-                    disc, torch.as_tensor(ds, dtype=torch.float32, device=device),
-                    torch.as_tensor(ds2, dtype=torch.float32, device=device), b_amp_s[pi], b_amp_s2[pi],
-                    args.disc_grad_penalty)
-                disc_opt.zero_grad()
-                d_loss.backward()
-                disc_opt.step()
-                acc("disc_loss", d_loss)
-                for k_, v_ in dd.items():
-                    acc(f"disc_{k_}", v_)
-
-                if args.desired_kl > 0:  # legged_gym's adaptive schedule
-                    kl = approx_kl.item()
-                    if kl > 2.0 * args.desired_kl:
-                        lr = max(1e-5, lr / 1.5)
-                    elif 0.0 < kl < 0.5 * args.desired_kl:
-                        lr = min(1e-2, lr * 1.5)
-                    for opt in (actor_opt, critic_opt):
-                        for g in opt.param_groups:
-                            g["lr"] = lr
-            if args.target_kl is not None and approx_kl.item() > args.target_kl:
+                d_out = update_disc(L, args, amp_s[pi], amp_s2[pi], *demos.sample_pairs(args.disc_batch_size, demo_rng))
+                s["totals"]["skipped_updates"] += sum(int(o.pop("skipped_updates")) for o in (a_out, c_out, d_out))
+                for k, v in {**a_out, **c_out, **d_out}.items():
+                    stats.setdefault(k, []).append(v)
+                adapt_lr(L, args, a_out["approx_kl"].item())
+            if args.target_kl is not None and a_out["approx_kl"].item() > args.target_kl:
                 break
+        s["totals"]["physics_resets"] += eps["physics_resets"]
+        times.update(rollout=t1 - t0, update=time.time() - t1, steps=times["steps"] + batch_size,
+                     train=times["train"] + time.time() - t0)
+        line = log_iteration(writer, s["global_step"], stats, buf, style, L, eps, s["totals"], times)
+        progress.write(f"iter {s['iteration']}/{num_iterations} {line}")
+        if args.eval_every > 0 and s["global_step"] - s["last_eval_step"] >= args.eval_every:
+            s["last_eval_step"] = s["global_step"]
+            run_eval(s["global_step"])
+        if s["global_step"] // ck_every > (s["global_step"] - batch_size) // ck_every:
+            checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"))
 
-        t_upd = time.time() - t_upd
-        # ---------------- logging ----------------
-        writer.add_scalar("charts/rollout_seconds", t_roll, global_step)
-        writer.add_scalar("charts/update_seconds", t_upd, global_step)
-        means = {k: torch.stack(v).float().mean().item() for k, v in stats.items()}
-        for k, v in means.items():
-            if k.startswith("pegrad/"):
-                writer.add_scalar(k, v, global_step)
-            elif k.startswith("disc_acc"):
-                writer.add_scalar(f"disc/{k[5:]}", v, global_step)
-            else:
-                writer.add_scalar(f"losses/{k}", v, global_step)
-        writer.add_scalar("disc/accuracy", 0.5 * (means["disc_acc_demo"] + means["disc_acc_policy"]), global_step)
-        writer.add_scalar("charts/learning_rate", lr, global_step)
-        writer.add_scalar("charts/action_std", actor.log_std.exp().mean().item(), global_step)
-        writer.add_scalar("charts/style_reward", style_buf.mean().item(), global_step)
-        writer.add_scalar("charts/task_reward", task_buf.mean().item(), global_step)
-        writer.add_scalar("charts/energy_per_step", energy_buf.mean().item(), global_step)
-        if ep_r:
-            writer.add_scalar("charts/episodic_return", float(np.mean(ep_r)), global_step)
-            writer.add_scalar("charts/episodic_length", float(np.mean(ep_l)), global_step)
-            writer.add_scalar("charts/episodic_energy", float(np.mean(ep_e)), global_step)
-            writer.add_scalar("charts/episodic_energy_per_step", float(np.mean(np.asarray(ep_e) / np.maximum(ep_l, 1))), global_step)
-        sps = int((global_step - start_step) / max(time.time() - start_time - eval_time, 1e-9))  # training only
-        writer.add_scalar("charts/SPS", sps, global_step)
-        print(f"iter {iteration}/{num_iterations} step {global_step} SPS {sps} (rollout {t_roll:.1f}s update {t_upd:.1f}s) "
-              f"task_r/step {task_buf.mean().item():.4f} style/step {style_buf.mean().item():.4f} "
-              f"energy/step {energy_buf.mean().item():.2f} disc_acc {0.5 * (means['disc_acc_demo'] + means['disc_acc_policy']):.2f}"
-              + (f" ep_return {np.mean(ep_r):.2f} ep_len {np.mean(ep_l):.0f}" if ep_r else ""), flush=True)
-
-        if args.eval_every > 0 and global_step - last_eval_step >= args.eval_every:
-            last_eval_step = global_step
-            run_eval(global_step)
-        if global_step // ck_every > (global_step - batch_size) // ck_every:
-            checkpoint(os.path.join(run_dir, "checkpoints", "last.pt"))
-
-    if args.eval_every > 0 and last_eval_step != global_step and global_step > 0:
-        last_eval_step = global_step
-        run_eval(global_step)
-    final = checkpoint(os.path.join(run_dir, "checkpoints", "last.pt"))
+    if args.eval_every > 0 and s["last_eval_step"] != s["global_step"] and s["global_step"] > 0:
+        s["last_eval_step"] = s["global_step"]
+        run_eval(s["global_step"])
+    final = checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"))
     if args.export:
-        meta = export_policy(final, venv, os.path.join(run_dir, "export"))
-        print(f"exported: {json.dumps(meta['files'])}")
+        from export_policy import export_policy
+        progress.write(f"exported: {export_policy(final, os.path.join(args.run_dir, 'export'))['files']}")
+    progress.close()
     writer.close()
-    with open(os.path.join(run_dir, "DONE"), "w") as f:
-        f.write(f"{global_step}\n")
-    return run_dir
+    run_harness.mark_done(args.run_dir, s["global_step"])
+    return args.run_dir
 
 
 if __name__ == "__main__":

@@ -127,6 +127,13 @@ OBS_NOISE = {"lin_vel": 0.1, "ang_vel": 0.2, "gravity": 0.05, "dof_pos": 0.01, "
 OBS_SLICES = {"lin_vel": slice(0, 3), "ang_vel": slice(3, 6), "gravity": slice(6, 9),
               "commands": slice(9, 12), "dof_pos": slice(12, 24), "dof_vel": slice(24, 36),
               "actions": slice(36, 48)}
+#: the observation as a deployment reads it: (name, slice, scale name in OBS_SCALES); written by
+#: the policy export (``export_policy.py``) next to the exported network
+OBS_LAYOUT = (("base_lin_vel", OBS_SLICES["lin_vel"], "lin_vel"), ("base_ang_vel", OBS_SLICES["ang_vel"], "ang_vel"),
+              ("projected_gravity", OBS_SLICES["gravity"], "gravity"),
+              ("command_vx_vy_wz", OBS_SLICES["commands"], "commands"),
+              ("dof_pos_minus_default", OBS_SLICES["dof_pos"], "dof_pos"),
+              ("dof_vel", OBS_SLICES["dof_vel"], "dof_vel"), ("last_action", OBS_SLICES["actions"], "actions"))
 REWARD_WEIGHTS = {"lin_vel_xy": 1.5, "ang_vel_yaw": 0.75, "feet_air_time": 0.25, "lin_vel_z": -2.0,
                   "ang_vel_xy": -0.05, "orientation": -2.5, "torque": -0.0002}
 TASK_REWARD_TERMS = tuple(k for k in REWARD_WEIGHTS if k != "torque")

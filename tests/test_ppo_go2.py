@@ -156,7 +156,8 @@ vec = st.lists(st.floats(-10, 10, allow_nan=False, width=64), min_size=6, max_si
 def test_pegrad_projection_properties(a, b, scale):
     g_r = torch.tensor(a, dtype=torch.float64)
     g_e = torch.tensor(b, dtype=torch.float64) * scale
-    upd, perp, d = P.pegrad_project(g_r, g_e)
+    upd, d = P.pegrad_project(g_r, g_e)  # one contract in every script: (update, stats)
+    perp = upd - g_r
     assert torch.isfinite(upd).all() and torch.isfinite(perp).all()
     assert all(torch.isfinite(v) for v in d.values())
     nr = g_r.norm()
@@ -165,7 +166,8 @@ def test_pegrad_projection_properties(a, b, scale):
     if nr > 1e-3:
         assert abs(perp @ g_r) <= 1e-9 * nr * max(g_e.norm(), 1.0)  # orthogonality
         assert torch.allclose(upd, _pegrad_reference(g_r, g_e), atol=1e-9)
-        upd_par, perp_par, _ = P.pegrad_project(g_r, -2.5 * g_r)    # parallel (even opposed) => g_R
+        upd_par, _ = P.pegrad_project(g_r, -2.5 * g_r)    # parallel (even opposed) => g_R
+        perp_par = upd_par - g_r
         assert torch.allclose(upd_par, g_r, atol=1e-9) and perp_par.norm() <= 1e-9 * nr
 
 
@@ -173,7 +175,7 @@ def test_pegrad_projection_zero_gradients_are_safe():
     z = torch.zeros(5)
     g = torch.tensor([1.0, -2.0, 0.5, 3.0, 0.0])
     for g_r, g_e, expect in ((z, g, z), (g, z, g), (z, z, z)):
-        upd, perp, d = P.pegrad_project(g_r, g_e)
+        upd, d = P.pegrad_project(g_r, g_e)
         assert torch.isfinite(upd).all() and all(torch.isfinite(v) for v in d.values())
         assert torch.equal(upd, expect)
 

@@ -18,22 +18,10 @@ import sac_pcgrad
 import sac_pegrad
 
 
-def _as_update_stats(project):
-    """Adapt ``(update, ..., stats)`` returns to ``(update, stats)`` with the SAC key names."""
-
-    def call(g_r, g_e):
-        out = project(g_r, g_e)
-        stats = {("cos" if k == "cos_gr_ge" else k): v for k, v in out[-1].items()}
-        return out[0], stats
-
-    call.__module__, call.__name__ = project.__module__, project.__name__
-    return call
-
-
 def _pegrad_impls():
     impls = [sac_pegrad.pegrad_project]
-    try:
-        impls.append(_as_update_stats(importlib.import_module("ppo_pegrad_go2").pegrad_project))
+    try:  # every script's pegrad_project has the same contract: (update, stats)
+        impls.append(importlib.import_module("ppo_pegrad_go2").pegrad_project)
     except (ImportError, AttributeError):
         pass
     return impls

@@ -1,0 +1,338 @@
+"""Run plumbing shared by the training scripts (what CleanRL keeps in ``cleanrl_utils``).
+
+The algorithm stays in each script (``Args``, networks, buffer, projection, update steps, the
+loop); this module owns what every run needs around it, written once:
+
+* :func:`parse_cli` -- tyro parsing; a bad flag is one line naming the valid choices;
+* :func:`resume_args` -- **the one resume rule**: a resumed run continues with its stored
+  arguments and its stored budget; ``--total-timesteps`` extends the budget only when given;
+  the flags that may change on resume are :data:`MAY_CHANGE_ON_RESUME`, nothing else may.
+  Resuming with a larger budget drops the old ``DONE`` until the run reaches the new one;
+* :func:`open_run` -- the run directory, the TensorBoard writer (on resume it purges what a
+  killed session logged after its checkpoint), W&B, the start-up line;
+* :func:`save_atomic`, :func:`load_checkpoint`, :func:`rng_state` / :func:`set_rng_state`,
+  :func:`mark_done`;
+* :func:`step_if_finite` -- a non-finite loss or gradient skips that optimiser step;
+* :class:`Progress` -- a progress bar (step, SPS, ETA, latest return/energy) on a terminal,
+  one line per ``print_every`` steps in a log file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import os
+import random
+import re
+import sys
+import time
+
+import numpy as np
+import torch
+
+#: flags a resumed run may change; every other flag keeps its stored value (an attempt to change
+#: one is an error). ``total_timesteps`` only extends the budget when given.
+MAY_CHANGE_ON_RESUME = (
+    "total_timesteps", "eval_every", "eval_episodes", "log_every", "print_every", "checkpoint_every",
+    "track", "wandb_project_name", "wandb_entity", "cuda", "num_threads", "env_threads", "export",
+)
+_NEVER_STORED = ("resume", "run_dir")
+
+_CLI_GIVEN: dict[int, set] = {}     # id(args) -> fields given on the command line with --resume
+_LOADED: dict[str, dict] = {}       # checkpoint read by parse_cli, handed on to resume_args
+
+
+def fail(msg: str):
+    """A one-line error for bad input (no traceback)."""
+    raise SystemExit(f"error: {msg}")
+
+
+# ----------------------------------------------------------------------------- command line
+def _one_line(text: str) -> str:
+    """tyro's boxed error -> one line (choices listed as ``valid choices: a, b``)."""
+    lines = [ln.strip(" \u2502\u256d\u256e\u2570\u256f\t") for ln in text.splitlines()]
+    body = []
+    for ln in lines[1:]:
+        if ln.startswith("\u2500"):
+            break
+        if ln:
+            body.append(ln)
+    msg = " ".join(body) or next((ln for ln in lines if ln), "bad arguments")
+    m = re.search(r"invalid choice '(.*?)' for argument '(\S+?)'\. Expected one of \((.*)\)", msg)
+    if m:
+        choices = ", ".join(c.strip().strip("'\"") for c in m.group(3).split(","))
+        msg = f"unknown {m.group(2)} {m.group(1)!r}; valid choices: {choices}"
+    return f"{msg} (see --help)"
+
+
+def checkpoint_path(path: str) -> str:
+    """``--resume`` takes a run directory (its ``checkpoints/last.pt``) or a checkpoint file."""
+    return os.path.join(path, "checkpoints", "last.pt") if os.path.isdir(path) else path
+
+
+def load_checkpoint(path: str, script: str | None = None) -> dict:
+    """Read a checkpoint (run dir or file); one-line errors; ``script`` checks it is a full one."""
+    path = checkpoint_path(path)
+    if path in _LOADED:
+        ckpt = _LOADED.pop(path)
+    else:
+        if not os.path.isfile(path):
+            fail(f"no checkpoint at {path}")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:  # corrupt or truncated file
+            first = str(e).splitlines()[0] if str(e) else ""
+            fail(f"cannot read checkpoint {path}: {type(e).__name__}: {first}")
+    if script is not None and (not isinstance(ckpt, dict) or ckpt.get("script") != script
+                               or not ckpt.get("resumable")):
+        fail(f"{path} is not a full {script} checkpoint (use checkpoints/last.pt of a {script} run)")
+    return ckpt
+
+
+def parse_cli(args_cls, argv=None, validate=None):
+    """tyro on ``args_cls``, its boxed parse errors folded into one line.
+
+    With ``--resume`` the stored arguments are the defaults, so the command line only names what
+    changes; :func:`resume_args` then applies the resume rule. ``validate(args)`` runs last.
+    """
+    import tyro
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    default, stored = None, None
+    if "--resume" in argv[:-1] or any(a.startswith("--resume=") for a in argv):
+        i = next(i for i, a in enumerate(argv) if a == "--resume" or a.startswith("--resume="))
+        where = argv[i + 1] if argv[i] == "--resume" else argv[i].split("=", 1)[1]
+        ckpt = load_checkpoint(where)
+        if not isinstance(ckpt, dict) or not isinstance(ckpt.get("args"), dict):
+            fail(f"{checkpoint_path(where)} holds no stored arguments")
+        _LOADED[checkpoint_path(where)] = ckpt
+        stored = _stored_args(args_cls, ckpt["args"])
+        default = args_cls(**{**stored, "resume": where})
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(err):
+            args = tyro.cli(args_cls, args=argv, default=default)
+    except SystemExit as e:
+        if not e.code:  # --help: tyro's text as it is
+            sys.stdout.write(err.getvalue())
+            raise
+        fail(_one_line(err.getvalue()))
+    if stored is not None:
+        _CLI_GIVEN[id(args)] = {k for k, v in stored.items() if getattr(args, k) != v}
+    if validate is not None:
+        validate(args)
+    return args
+
+
+def _stored_args(args_cls, stored: dict) -> dict:
+    names = {f.name for f in dataclasses.fields(args_cls)}
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in stored.items()
+            if k in names and k not in _NEVER_STORED}
+
+
+# ----------------------------------------------------------------------------- resume
+def resume_args(args, script: str):
+    """The resume rule. Returns ``(args, checkpoint)``; ``(args, None)`` for a fresh run.
+
+    The resumed run keeps its stored arguments and its stored budget. A flag of
+    :data:`MAY_CHANGE_ON_RESUME` takes the new value where it was given (on the command line, or
+    set to a non-default value in code); changing any other flag is a one-line error.
+    """
+    if not args.resume:
+        return args, None
+    cls = type(args)
+    ckpt = load_checkpoint(args.resume, script)
+    stored = _stored_args(cls, ckpt["args"])
+    given = _CLI_GIVEN.pop(id(args), None)
+    if given is None:  # built in code: a field counts as given where it differs from the default
+        defaults = cls()
+        given = {f.name for f in dataclasses.fields(cls) if f.name not in _NEVER_STORED
+                 and getattr(args, f.name) != getattr(defaults, f.name)}
+    bad = sorted(k for k in given if k not in MAY_CHANGE_ON_RESUME and k in stored
+                 and getattr(args, k) != stored[k])
+    if bad:
+        names = ", ".join(f"--{k.replace('_', '-')}" for k in bad)
+        may = ", ".join(f"--{k.replace('_', '-')}" for k in MAY_CHANGE_ON_RESUME if hasattr(args, k))
+        fail(f"{names} cannot change on --resume (the run keeps its stored arguments; may change: {may})")
+    merged = {**stored, **{k: getattr(args, k) for k in given if k in MAY_CHANGE_ON_RESUME}}
+    run_dir = args.resume if os.path.isdir(args.resume) else ckpt["args"].get("run_dir")
+    new = cls(**{**merged, "resume": args.resume, "run_dir": run_dir})
+    done = os.path.join(run_dir, "DONE")
+    if ckpt["global_step"] < new.total_timesteps and os.path.exists(done):
+        os.remove(done)  # the run is being extended: not done until it reaches the new budget
+    return new, ckpt
+
+
+# ----------------------------------------------------------------------------- run directory
+def seed_everything(seed: int, torch_deterministic: bool = True) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.backends.cudnn.deterministic = torch_deterministic
+
+
+def pick_device(cuda: bool) -> torch.device:
+    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def open_run(args, default_dir: str, start_step: int, resumed: bool, device=None):
+    """Create the run directory (``args.run_dir``, default ``default_dir``) and its writer.
+
+    On resume the writer purges events after ``start_step`` (what a killed session logged past
+    its checkpoint; what it logged at the checkpoint step came before the checkpoint and stays).
+    Prints the start-up line: run directory, device, how to watch it in TensorBoard.
+    """
+    from torch.utils.tensorboard import SummaryWriter
+
+    args.run_dir = args.run_dir or default_dir
+    os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
+    if getattr(args, "track", False):
+        try:
+            import wandb
+        except ImportError:
+            fail("--track needs wandb: pip install wandb")
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(args.run_dir)),
+                   id=re.sub(r"[^A-Za-z0-9_-]", "_", os.path.basename(os.path.normpath(args.run_dir)))[-64:],
+                   resume="allow", save_code=True)
+    writer = SummaryWriter(args.run_dir, purge_step=start_step + 1 if resumed else None)
+    if not resumed:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+            f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
+    what = f"resumed at step {start_step:,}" if resumed else "new run"
+    print(f"{what}: {args.run_dir} | device {device} | watch: tensorboard --logdir {args.run_dir}", flush=True)
+    return writer
+
+
+def mark_done(run_dir: str, step: int) -> None:
+    with open(os.path.join(run_dir, "DONE"), "w") as f:
+        f.write(f"{step}\n")
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def save_atomic(obj, path: str) -> None:
+    """Write to ``path.tmp.<pid>``, fsync, rename: a crash mid-write leaves the previous file."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp.{os.getpid()}"
+    try:
+        torch.save(obj, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+
+
+def rng_state(device=None, **generators) -> dict:
+    """Python, NumPy, torch (and CUDA) global RNG states plus named ``np.random.Generator``s."""
+    return {"py": random.getstate(), "np": np.random.get_state(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if device is not None and torch.device(device).type == "cuda"
+            else None,
+            "generators": {k: g.bit_generator.state for k, g in generators.items()}}
+
+
+def set_rng_state(st: dict, device=None, **generators) -> None:
+    random.setstate(st["py"])
+    np.random.set_state(st["np"])
+    torch.set_rng_state(st["torch"])
+    if st.get("cuda") is not None and device is not None and torch.device(device).type == "cuda":
+        torch.cuda.set_rng_state_all(st["cuda"])
+    for k, g in generators.items():
+        g.bit_generator.state = st["generators"][k]
+
+
+# ----------------------------------------------------------------------------- faults
+def grads_finite(params) -> bool:
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return True
+    return bool(torch.isfinite(torch.stack(torch._foreach_norm(grads)).sum()))
+
+
+def step_if_finite(optimizer, params=None) -> bool:
+    """``optimizer.step()`` unless a gradient is NaN/inf (then the gradients are dropped and the
+    weights and the optimiser state stay as they are). Returns whether it stepped."""
+    if params is None:
+        params = [p for g in optimizer.param_groups for p in g["params"]]
+    if grads_finite(params):
+        optimizer.step()
+        return True
+    optimizer.zero_grad(set_to_none=True)
+    return False
+
+
+# ----------------------------------------------------------------------------- progress
+def _fmt_duration(s: float) -> str:
+    if not np.isfinite(s):
+        return "?"
+    s = int(s)
+    d, h, m = s // 86400, s % 86400 // 3600, s % 3600 // 60
+    return f"{d}d {h}h" if d else (f"{h}h {m:02d}m" if h else f"{m}m {s % 60:02d}s")
+
+
+class Progress:
+    """Progress of a run: a tqdm bar on a terminal (step, SPS, ETA, latest return and energy,
+    refreshed from the first step), one status line per ``print_every`` steps otherwise.
+
+    ``update(step, **latest)`` after every env step (``step`` = steps done); ``write(line)``
+    prints without breaking the bar; ``mark()`` starts the window that :meth:`update` uses to
+    print one duration estimate (``estimate_after`` seconds later, with ``hint`` appended).
+    """
+
+    def __init__(self, total: int, start: int = 0, print_every: int = 10_000, interactive: bool | None = None,
+                 hint: str = "", estimate_after: float = 20.0):
+        self.total, self.start, self.print_every = total, start, max(1, print_every)
+        self.interactive = sys.stderr.isatty() if interactive is None else interactive
+        self.latest: dict = {}
+        self.t0 = time.time()
+        self._mark = None
+        self._estimated = False
+        self.hint, self.estimate_after = hint, estimate_after
+        self._last_post = 0.0
+        self.bar = None
+        if self.interactive:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, initial=start, unit="step", unit_scale=True, dynamic_ncols=True,
+                            mininterval=0.5, smoothing=0.05, file=sys.stderr)
+        self.step = start
+
+    def sps(self) -> float:
+        return (self.step - self.start) / max(time.time() - self.t0, 1e-9)
+
+    def _status(self) -> str:
+        r, e = self.latest.get("return", float("nan")), self.latest.get("energy", float("nan"))
+        return f"return={r:.2f} energy/step={e:.3f}"
+
+    def mark(self) -> None:
+        self._mark = (time.time(), self.step)
+
+    def update(self, step: int, **latest) -> None:
+        prev, self.step = self.step, step
+        self.latest.update({k: v for k, v in latest.items() if v is not None})
+        now = time.time()
+        if self.bar is not None:
+            self.bar.update(step - prev)
+            if now - self._last_post > 1.0:
+                self.bar.set_postfix_str(self._status(), refresh=False)
+                self._last_post = now
+        elif step // self.print_every > prev // self.print_every:
+            print(f"step={step} {self._status()} SPS={int(self.sps())}", flush=True)
+        if self._mark is not None and not self._estimated and now - self._mark[0] >= self.estimate_after:
+            self._estimated = True
+            rate = (step - self._mark[1]) / (now - self._mark[0])
+            left = (self.total - step) / max(rate, 1e-9)
+            self.write(f"estimate: {rate:.0f} steps/s on this machine, about {_fmt_duration(left)} for the "
+                       f"remaining {self.total - step:,} steps{self.hint}")
+
+    def write(self, line: str) -> None:
+        if self.bar is not None:
+            self.bar.write(line, file=sys.stderr)
+        else:
+            print(line, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
