@@ -8,7 +8,9 @@ The checkpoint (a ``torch.save``d dict) names its script (``ckpt["script"]``, im
 repository root), whose ``load_policy(ckpt)`` gives the deterministic policy; the env is
 ``envs.make_env(ckpt["env_id"], seed=SEED, energy=ckpt["args"]["energy"], **ckpt["env_options"])``.
 The episodes follow each other in one env seeded once with ``--seed`` (so they start from
-different states, reproducibly).
+different states, reproducibly). A Go2 checkpoint is evaluated on the nominal robot without
+observation noise (``envs.go2_protocols.EVAL_OPTIONS``, as the PPO script's own evaluations), and
+its standing and walking protocols (``envs.go2_protocols``) run too (``--no-protocols``: not).
 
 Per episode: ``return``, ``length``, ``energy_abs_torque_per_step`` (mean Σ|τ| per step, the
 paper's energy), ``energy_mech_power_per_step`` (mean Σ|τ·ω|), and their episode totals
@@ -264,6 +266,19 @@ def run_episodes(policy, env, episodes: int, recorder=None, record_episodes: int
     return rows
 
 
+def go2_protocols(policy, ckpt: dict, args) -> dict:
+    """The standing, walking and return protocols of a Go2 checkpoint (envs.go2_protocols), with
+    the protocol settings it was trained with and ``--episodes`` robots."""
+    import dataclasses
+
+    from envs.go2_protocols import ProtocolConfig, run_protocols
+
+    names = {f.name for f in dataclasses.fields(ProtocolConfig)} - {"robots", "energy"}
+    cfg = ProtocolConfig(robots=args.episodes, energy=ckpt["args"].get("energy", "abs_torque"),
+                         **{k: v for k, v in ckpt["args"].items() if k in names})
+    return run_protocols(policy, cfg, args.seed)
+
+
 def summarize(rows: list[dict], n_boot: int) -> dict:
     out = {}
     for m in METRICS:
@@ -288,6 +303,8 @@ def parse_args(argv=None):
     ap.add_argument("--video-size", default="480x640", help="HEIGHTxWIDTH of the video (default 480x640)")
     ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     ap.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    ap.add_argument("--no-protocols", dest="protocols", action="store_false",
+                    help="Go2 checkpoints: skip the standing/walking protocols (run by default)")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -316,6 +333,10 @@ def main(argv=None) -> int:
 
         energy = ckpt["args"].get("energy", "abs_torque")
         options = dict(ckpt["env_options"])
+        go2 = str(ckpt["env_id"]).startswith("go2-")
+        if go2:  # the nominal robot, no observation noise: the protocols' settings, not training's
+            from envs.go2_protocols import EVAL_OPTIONS
+            options.update(EVAL_OPTIONS)
         own_render = False
         env = None
         if args.video is not None:  # the env's own renderer, at the video's size
@@ -347,6 +368,7 @@ def main(argv=None) -> int:
         with torch.no_grad():
             rows = run_episodes(policy, env, args.episodes, recorder, args.video_episodes if recorder else 0,
                                 args.max_steps, progress)
+            protocols = go2_protocols(policy, ckpt, args) if go2 and args.protocols else None
         wall = time.perf_counter() - t0
         if recorder is not None:
             recorder.close()
@@ -369,11 +391,11 @@ def main(argv=None) -> int:
             wr.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
     meta = {"checkpoint": str(path), "script": ckpt["script"], "env_id": ckpt["env_id"],
             "env_options": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v))
-                            for k, v in ckpt["env_options"].items()},
+                            for k, v in options.items()},
             "energy_mode": ckpt["args"].get("energy", "abs_torque"), "global_step": int(ckpt["global_step"]),
             "episodes": args.episodes, "seed": args.seed, "max_steps": args.max_steps, "confidence": 0.95,
             "n_boot": args.n_boot, "wall_s": round(wall, 3), "metrics": summary,
-            "video": str(args.video) if args.video else None}
+            "video": str(args.video) if args.video else None, "protocols": protocols}
     json_path.write_text(json.dumps(meta, indent=2) + "\n")
 
     print(f"\n{ckpt['script']} on {ckpt['env_id']} at step {int(ckpt['global_step'])}: {args.episodes} deterministic "
@@ -381,6 +403,9 @@ def main(argv=None) -> int:
     for m in METRICS:
         s = summary[m]
         print(f"  {m:28s} {s['mean']:12.4f}  [{s['ci95_low']:.4f}, {s['ci95_high']:.4f}]")
+    if protocols is not None:
+        from envs.go2_protocols import format_protocols
+        print(format_protocols(protocols))
     print(f"wrote {csv_path} and {json_path}" + (f" and {args.video} ({recorder.frames} frames, {gl})" if args.video else ""))
     return 0
 

@@ -93,3 +93,91 @@ def test_go2_vec_env_is_a_gymnasium_vector_env():
         wrapped.step(np.zeros((2, 12), np.float32))
     obs2, _ = go2.Go2VecEnv(num_envs=2, seed=3, num_threads=1).reset(seed=3)
     np.testing.assert_array_equal(obs, obs2)
+
+
+# ------------------------------------------------------------------------------ SIGKILL + resume
+import os  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import torch  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+KILL_RUNS = {
+    "ppo_pegrad_go2": ["--num-envs", "4", "--num-steps", "16", "--num-minibatches", "2", "--update-epochs", "2",
+                       "--actor-hidden", "32", "32", "--critic-hidden", "32", "--disc-hidden", "32", "16",
+                       "--disc-batch-size", "32", "--no-cuda", "--env-threads", "1", "--num-threads", "1",
+                       "--eval-every", "0", "--total-timesteps", "1280", "--checkpoint-every", "128"],
+}
+
+
+def _tensors_equal(a, b, path="") -> list[str]:
+    """Paths where two checkpoint trees differ (tensors and arrays compared bit for bit)."""
+    if isinstance(a, dict):
+        if set(a) != set(b):
+            return [f"{path}: keys {sorted(set(a) ^ set(b))}"]
+        return [p for k in a for p in _tensors_equal(a[k], b[k], f"{path}/{k}")]
+    if isinstance(a, (list, tuple)):
+        if len(a) != len(b):
+            return [f"{path}: lengths"]
+        return [p for i, (x, y) in enumerate(zip(a, b)) for p in _tensors_equal(x, y, f"{path}/{i}")]
+    if torch.is_tensor(a):
+        return [] if a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b) else [path]
+    if isinstance(a, np.ndarray):
+        return [] if np.array_equal(a, b) else [path]
+    if isinstance(a, float) and np.isnan(a):
+        return [] if np.isnan(b) else [path]
+    return [] if a == b else [path]
+
+
+def _run(script, argv):
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, f"{script}.py"), *argv], cwd=ROOT, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _kill_after(p, lines: int, delay: float) -> bool:
+    """SIGKILL ``p`` ``delay`` s after its ``lines``-th progress line; False if it ended first."""
+    seen = 0
+    for line in p.stdout:
+        seen += line.startswith(("iter ", "step="))
+        if seen >= lines:
+            time.sleep(delay)
+            p.send_signal(signal.SIGKILL)
+            p.wait()
+            return True
+    p.wait()
+    return False
+
+
+@pytest.mark.parametrize("script", sorted(KILL_RUNS))
+def test_sigkill_at_random_points_then_resume_is_bit_equal(tmp_path, script):
+    flags = KILL_RUNS[script]
+    ref, d = str(tmp_path / "ref"), str(tmp_path / "killed")
+    p = _run(script, flags + ["--run-dir", ref])
+    out = p.communicate(timeout=600)[0]
+    assert p.returncode == 0, out
+    rng = np.random.default_rng(0)
+    kills = 0
+    for attempt in range(12):
+        resume = os.path.isfile(os.path.join(d, "checkpoints", "last.pt"))
+        # what scripts/sweep.sh does: the same line, --resume in place of --run-dir once a checkpoint
+        # exists; the budget is not repeated on resume (the stored one holds)
+        p = _run(script, ["--resume", d] if resume else flags + ["--run-dir", d])
+        if kills < 3 and _kill_after(p, int(rng.integers(1, 6)), float(rng.uniform(0.0, 0.2))):
+            kills += 1
+            continue
+        out = p.communicate(timeout=600)[0] if p.returncode is None else ""
+        assert p.returncode == 0, out
+        if os.path.exists(os.path.join(d, "DONE")):
+            break
+    assert kills == 3 and os.path.exists(os.path.join(d, "DONE"))
+    a = torch.load(os.path.join(ref, "checkpoints", "last.pt"), weights_only=False)
+    b = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=False)
+    for c in (a, b):  # where the run lives and how it was started differ by construction
+        c["args"] = {k: v for k, v in c["args"].items() if k not in ("run_dir", "resume")}
+    diff = [p for k in a for p in _tensors_equal(a[k], b[k], k)]
+    assert not diff, diff
+    assert a["global_step"] == b["global_step"]
