@@ -750,3 +750,39 @@ def test_tiny_real_ppo_sweep_and_evaluate(tmp_path):
         rows = list(reader)
     assert len(rows) == 1 and 1 <= int(rows[0]["length"]) <= 20 and float(rows[0]["energy_abs_torque_per_step"]) > 0
     assert json.loads((tmp_path / "res.json").read_text())["env_id"] == "go2-saw"
+
+
+@needs_ppo
+def test_evaluate_ppo_checkpoint_on_the_nominal_robot_with_the_protocols(tmp_path):
+    """A PPO checkpoint is evaluated as the PPO script evaluates: no domain randomisation, no
+    observation noise (the training env has both), and the standing/walking protocols."""
+    import envs
+    import torch
+
+    import ppo_pegrad_go2 as P
+
+    d = tmp_path / "run"
+    sh([PY, REPO / "ppo_pegrad_go2.py", *TINY_PPO, "--run-dir", d, "--stand-burnin-s", "0.1", "--stand-seconds",
+        "0.2", "--walk-distance", "0.05", "--walk-startup-s", "0.1", "--walk-slowdown-s", "0.1"], timeout=300)
+    p = sh([PY, REPO / "scripts" / "evaluate.py", d, "--which", "last", "--episodes", "2", "--max-steps", "30",
+            "--seed", "3", "--out", tmp_path / "res", "--quiet"], timeout=300)
+    with open(tmp_path / "res.csv") as f:
+        rows = list(csv.DictReader(f))
+    ck = torch.load(d / "checkpoints" / "last.pt", weights_only=False)
+    assert ck["env_options"] == {"domain_randomization": True, "obs_noise": True}  # how it was trained
+    policy = P.load_policy(ck)
+    env = envs.make_env("go2-saw", seed=3, domain_randomization=False, obs_noise=False)
+    obs, _ = env.reset()
+    for row in rows:
+        ret, n = 0.0, 0
+        while True:
+            obs, r, term, trunc, _ = env.step(policy(obs[None])[0])
+            ret, n = ret + r, n + 1
+            if term or trunc or n >= 30:
+                break
+        obs, _ = env.reset()
+        assert int(row["length"]) == n and float(row["return"]) == pytest.approx(ret, rel=1e-9, abs=1e-12)
+    res = json.loads((tmp_path / "res.json").read_text())
+    assert res["env_options"] == {"domain_randomization": False, "obs_noise": False}
+    assert {"stand/torque", "stand/success", "walk/success", "walk/speed_error", "return"} <= set(res["protocols"])
+    assert "standing" in p.stdout and "walking" in p.stdout
