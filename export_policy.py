@@ -24,6 +24,34 @@ import torch
 from envs import go2
 
 
+class DeployPolicy(torch.nn.Module):
+    """Deterministic deployable policy: ``net(clip((obs - mean) / std, +-clip))`` on the raw observation."""
+
+    def __init__(self, net: torch.nn.Module, mean=None, std=None, clip: float = 1e30):
+        super().__init__()
+        self.net = net
+        d = net[0].in_features
+        self.register_buffer("obs_mean", torch.zeros(d) if mean is None else mean.float().clone())
+        self.register_buffer("obs_std", torch.ones(d) if std is None else std.float().clone())
+        self.clip = float(clip)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(((obs - self.obs_mean) / self.obs_std).clamp(-self.clip, self.clip))
+
+
+def numpy_policy(module: torch.nn.Module, obs_dim: int, device="cpu"):
+    """``policy(obs ndarray (N, obs_dim)) -> action ndarray``; ``policy.module`` is ``module``."""
+    module = module.to(device).eval()
+
+    @torch.no_grad()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device).reshape(-1, obs_dim)
+        return module(x).cpu().numpy()
+
+    policy.module = module
+    return policy
+
+
 def _policy_module(ckpt: dict):
     """The deterministic policy of a checkpoint as an ``nn.Module`` (its script's ``load_policy``)."""
     return importlib.import_module(ckpt["script"]).load_policy(ckpt).module.cpu().eval()

@@ -27,12 +27,8 @@ clipped surrogate.
     python ppo_pegrad_go2.py --resume runs/<dir>                  # continue a run exactly
     python export_policy.py runs/<dir>                            # TorchScript + ONNX + JSON
 
-Numbers: PPO hyperparameters from legged_gym / rsl_rl (Rudin et al. 2022, BSD-3): lr 1e-3 with
-the adaptive KL schedule (desired KL 0.01), 24 steps x 4096 envs, 5 epochs x 4 minibatches,
-clip 0.2, entropy 0.01, value coefficient 1, grad-norm 1, actor/critic MLPs 512-256-128 ELU,
-initial action std 1. Reward weights and AMP numbers from the paper's Appendix table
-(style x0.4, torque -0.0002). Discriminator recipe (BCE, demo = 1 / policy = 0, gradient
-penalty 5 on demonstration samples) from IsaacGymEnvs' AMP (NVIDIA, BSD-3). Code written here.
+Where the numbers come from (legged_gym / rsl_rl, the paper's Appendix table, IsaacGymEnvs' AMP):
+docs/ppo_go2.md. Code written here.
 """
 
 from __future__ import annotations
@@ -177,9 +173,7 @@ class Args:
 
 
 
-# ============================================================================================
-# Pure pieces: GAE, style reward, projections (no env needed; tested in tests/test_ppo_go2.py)
-# ============================================================================================
+# ---------- Pure pieces: GAE, style reward, projections (no env needed; tested in tests/test_ppo_go2.py)
 
 def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):
     """Generalised advantage estimation with truncation handled by bootstrapping.
@@ -279,18 +273,12 @@ def chain_project(grads: torch.Tensor, eps: float = 1e-12, rel_tol: float = 1e-5
         keep = npk > (rel_tol * g.norm() + eps)
         basis.append(torch.where(keep, perp / npk.clamp_min(eps), zero))
     norms = grads.norm(dim=1)
-    diag = {
-        "norms": norms,
-        "cos_to_top": (grads @ g0) / (norms * n0).clamp_min(eps * eps),
-        "perp_norms": torch.stack(perp_norms),
-        "rescaled": torch.stack(rescaled),
-    }
+    diag = {"norms": norms, "cos_to_top": (grads @ g0) / (norms * n0).clamp_min(eps * eps),
+            "perp_norms": torch.stack(perp_norms), "rescaled": torch.stack(rescaled)}
     return update, torch.stack(perps), diag
 
 
-# ============================================================================================
-# Networks
-# ============================================================================================
+# ---------- Networks
 
 def mlp(inp: int, hidden, out: int, out_gain: float = 1.0) -> nn.Sequential:
     layers, d = [], inp
@@ -398,9 +386,7 @@ def discriminator_loss(disc: Discriminator, demo_s, demo_s2, pol_s, pol_s2, gp_c
     return loss, diag
 
 
-# ============================================================================================
-# Methods: objectives, signs, critics
-# ============================================================================================
+# ---------- Methods: objectives, signs, critics
 
 def objectives(method: str) -> tuple[str, ...]:
     """Objectives with a critic, in priority order (row 0 of the projection is the top)."""
@@ -430,38 +416,21 @@ def scalarised_advantage(adv: torch.Tensor, lam: float, reward_dt: float, energy
 
 def validate(args: Args) -> None:
     """One-line errors for bad values (tyro already checked the types and the choices)."""
-    bad = run_harness.fail
-    for name, choices in (("method", METHODS), ("energy", ENERGY_MODES)):
-        if getattr(args, name) not in choices:
-            bad(f"unknown --{name} {getattr(args, name)!r}; valid choices: {', '.join(choices)}")
-    if not (args.lam >= 0 and math.isfinite(args.lam)):
-        bad(f"--lam must be a finite number >= 0, got {args.lam}")
-    if not (args.torque_penalty >= 0 and math.isfinite(args.torque_penalty)):
-        bad(f"--torque-penalty must be a finite number >= 0, got {args.torque_penalty}")
-    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes", "disc_batch_size"):
-        if getattr(args, name) < 1:
-            bad(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.total_timesteps < 0:
-        bad(f"--total-timesteps must be >= 0, got {args.total_timesteps}")
+    run_harness.check_ranges(
+        args, at_least_1=("num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes", "disc_batch_size"),
+        positive=("learning_rate", "disc_learning_rate", "energy_scale", "init_noise_std", "stand_seconds", "walk_speed",
+                  "walk_distance"), unit_interval=("gamma", "gae_lambda"), finite_non_negative=("lam", "torque_penalty"),
+        non_negative=("total_timesteps", "clip_coef", "ent_coef", "vf_coef", "max_grad_norm", "desired_kl",
+                      "disc_grad_penalty", "style_coef", "checkpoint_every", "eval_every", "stand_burnin_s",
+                      "walk_startup_s", "walk_slowdown_s"))
     if (args.num_envs * args.num_steps) % args.num_minibatches:
-        bad(f"--num-envs x --num-steps ({args.num_envs * args.num_steps}) must be divisible by --num-minibatches ({args.num_minibatches})")
-    for name in ("learning_rate", "disc_learning_rate", "energy_scale", "init_noise_std"):
-        if not getattr(args, name) > 0:
-            bad(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0 <= getattr(args, name) <= 1:
-            bad(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    for name in ("clip_coef", "ent_coef", "vf_coef", "max_grad_norm", "desired_kl", "disc_grad_penalty",
-                 "style_coef", "checkpoint_every", "eval_every", "stand_burnin_s", "walk_startup_s", "walk_slowdown_s"):
-        if getattr(args, name) < 0:
-            bad(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+        run_harness.fail(f"--num-envs x --num-steps ({args.num_envs * args.num_steps}) must be divisible by "
+                         f"--num-minibatches ({args.num_minibatches})")
     if not 0 < args.style_eps < 1:
-        bad(f"--style-eps must be in (0, 1), got {args.style_eps}")
-    if not (args.stand_seconds > 0 and args.walk_speed > 0 and args.walk_distance > 0):
-        bad("--stand-seconds, --walk-speed and --walk-distance must be > 0")
-    if not args.actor_hidden or not args.critic_hidden or not args.disc_hidden or \
-            min(args.actor_hidden + args.critic_hidden + args.disc_hidden) < 1:
-        bad("--actor-hidden, --critic-hidden and --disc-hidden need at least one positive size")
+        run_harness.fail(f"--style-eps must be in (0, 1), got {args.style_eps}")
+    if min(args.actor_hidden + args.critic_hidden + args.disc_hidden + (1,)) < 1 or \
+            not (args.actor_hidden and args.critic_hidden and args.disc_hidden):
+        run_harness.fail("--actor-hidden, --critic-hidden and --disc-hidden need at least one positive size")
 
 
 def parse_args(argv=None) -> Args:
@@ -469,9 +438,7 @@ def parse_args(argv=None) -> Args:
     return run_harness.parse_cli(Args, argv, validate)
 
 
-# ============================================================================================
-# The deployable policy and the evaluation protocols
-# ============================================================================================
+# ---------- The deployable policy and the evaluation protocols
 
 def env_options(args: Args) -> dict:
     """Extra ``envs.make_env("go2-saw", energy=args.energy, **options)`` kwargs of the training env
@@ -479,41 +446,18 @@ def env_options(args: Args) -> dict:
     return {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
 
 
-class DeployPolicy(nn.Module):
-    """Deterministic deployable policy: raw 48-dim observation -> action (normaliser included)."""
-
-    def __init__(self, actor: Actor, obs_rms: RunningMeanStd, norm_obs: bool):
-        super().__init__()
-        self.net = actor.mean
-        d = obs_rms.mean.shape[0]
-        mean = obs_rms.mean.float() if norm_obs else torch.zeros(d)
-        std = torch.sqrt(obs_rms.var.float() + 1e-8) if norm_obs else torch.ones(d)
-        self.register_buffer("obs_mean", mean.clone())
-        self.register_buffer("obs_std", std.clone())
-        self.clip = float(obs_rms.clip) if norm_obs else 1e30
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = ((obs - self.obs_mean) / self.obs_std).clamp(-self.clip, self.clip)
-        return self.net(x)
-
-
 def load_policy(ckpt: dict, device="cpu"):
     """Contract: checkpoint dict -> policy(obs (N, 48) float32 ndarray) -> action (N, 12) ndarray;
-    ``policy.module`` is the ``nn.Module`` (what ``export_policy.py`` exports)."""
-    cfg, obs_dim = ckpt["args"], ckpt["obs_dim"]
-    actor = Actor(obs_dim, ckpt["act_dim"], tuple(cfg["actor_hidden"]), cfg["init_noise_std"])
-    rms = RunningMeanStd(obs_dim)
+    ``policy.module`` is the deployable ``nn.Module`` (normaliser inside; ``export_policy.py``)."""
+    from export_policy import DeployPolicy, numpy_policy
+    cfg = ckpt["args"]
+    actor = Actor(ckpt["obs_dim"], ckpt["act_dim"], tuple(cfg["actor_hidden"]), cfg["init_noise_std"])
+    rms = RunningMeanStd(ckpt["obs_dim"])
     actor.load_state_dict(ckpt["actor"])
     rms.load_state_dict(ckpt["obs_rms"])
-    pol = DeployPolicy(actor, rms, cfg["norm_obs"]).to(device).eval()
-
-    @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device).reshape(-1, obs_dim)
-        return pol(x).cpu().numpy()
-
-    policy.module = pol
-    return policy
+    std = torch.sqrt(rms.var + 1e-8)
+    pol = DeployPolicy(actor.mean, rms.mean, std, rms.clip) if cfg["norm_obs"] else DeployPolicy(actor.mean)
+    return numpy_policy(pol, ckpt["obs_dim"], device)
 
 
 def evaluate(policy, args: Args, seed: int) -> dict:
@@ -527,9 +471,7 @@ def evaluate(policy, args: Args, seed: int) -> dict:
     return run_protocols(policy, cfg, seed)
 
 
-# ============================================================================================
-# Training: learner, rollout, update steps, the loop
-# ============================================================================================
+# ---------- Training: learner, rollout, update steps, the loop
 
 def torque_term(info, venv) -> np.ndarray:
     """-||tau||^2 (times the env's dt reward scaling) at weight 1: the env reports the torque
@@ -564,9 +506,8 @@ class Learner:
         return self.actor_opt.param_groups[0]["lr"]
 
     def set_lr(self, lr: float) -> None:
-        for opt in (self.actor_opt, self.critic_opt):
-            for g in opt.param_groups:
-                g["lr"] = lr
+        for g in self.actor_opt.param_groups + self.critic_opt.param_groups:
+            g["lr"] = lr
 
     def state_dict(self) -> dict:
         return {k: getattr(self, k).state_dict() for k in self.PARTS}

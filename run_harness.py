@@ -131,6 +131,17 @@ def _stored_args(args_cls, stored: dict) -> dict:
             if k in names and k not in _NEVER_STORED}
 
 
+def check_ranges(args, *, at_least_1=(), positive=(), non_negative=(), unit_interval=(), finite_non_negative=()):
+    """One-line errors for numeric flags out of range (each family of names, one rule)."""
+    rules = ((at_least_1, lambda v: v >= 1, "must be >= 1"), (positive, lambda v: v > 0, "must be > 0"),
+             (non_negative, lambda v: v >= 0, "must be >= 0"), (unit_interval, lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+             (finite_non_negative, lambda v: v >= 0 and np.isfinite(v), "must be a finite number >= 0"))
+    for names, ok, what in rules:
+        for n in names:
+            if not ok(getattr(args, n)):
+                fail(f"--{n.replace('_', '-')} {what}, got {getattr(args, n)}")
+
+
 # ----------------------------------------------------------------------------- resume
 def resume_args(args, script: str):
     """The resume rule. Returns ``(args, checkpoint)``; ``(args, None)`` for a fresh run.
