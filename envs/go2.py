@@ -821,8 +821,7 @@ class Go2SaWEnv(gym.Env):
         info["base_contact"] = bool(tinfo["base_contact"][0])
         info["torque_sq"] = float(tinfo["torque_sq"][0])
         if tinfo["physics_unstable"][0]:  # as in every env of the package: only when true
-            info = {**info, "energy": 0.0, "energy_abs_torque": 0.0, "energy_mech_power": 0.0,
-                    "physics_unstable": True}
+            info = {**info, **{k: 0.0 for k in info if k.startswith("energy")}, "physics_unstable": True}
             obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
         term, trunc = bool(terminated[0]), bool(truncated[0])
         self._needs_reset = term or trunc
