@@ -196,17 +196,19 @@ def test_resume_continues_exactly(tmp_path):
 
 
 def test_interrupted_checkpoint_write_keeps_previous(tmp_path, monkeypatch):
+    import run_harness  # every script saves through it
+
     path = str(tmp_path / "checkpoints" / "last.pt")
-    sac_pegrad.save_atomic({"global_step": 1}, path)
+    run_harness.save_atomic({"global_step": 1}, path)
 
     def dying_save(obj, f, *a, **k):
         with open(f, "wb") as fh:
             fh.write(b"partial")
         raise KeyboardInterrupt  # killed mid-write
 
-    monkeypatch.setattr(sac_pegrad.torch, "save", dying_save)
+    monkeypatch.setattr(run_harness.torch, "save", dying_save)
     with pytest.raises(KeyboardInterrupt):
-        sac_pegrad.save_atomic({"global_step": 2}, path)
+        run_harness.save_atomic({"global_step": 2}, path)
     monkeypatch.undo()
     assert torch.load(path, weights_only=False)["global_step"] == 1
 
