@@ -27,18 +27,20 @@ updates.
 
 from __future__ import annotations
 
-import dataclasses
 import os
-import random
-import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+import run_harness
+import sac_common
+from envs.energy import ENERGY_MODES
+from sac_common import ObsNormalizer, adam_moments, adam_step, normalize, step_diagnostics  # noqa: F401
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
@@ -63,7 +65,7 @@ class Args:
     # environment
     env: str = "dog-run"
     """env id of `envs.make_env` (dm_control `domain-task`, `h1-*`, ...)"""
-    energy: str = "abs_torque"
+    energy: Literal[ENERGY_MODES] = "abs_torque"
     """energy per step: `abs_torque` (sum |actuator force|, the paper's) or `mech_power` (sum |force * velocity|)"""
     small_control: bool = False
     """H1 tasks only: keep HumanoidBench's own `small_control` factor in the reward (the paper's Base)"""
@@ -103,7 +105,7 @@ class Args:
     """`plain` (conflict test and projection in Euclidean space) or `adam`: both in Adam's preconditioned metric"""
 
     # networks
-    arch: str = "simba"
+    arch: Literal["simba", "mlp"] = "simba"
     """network architecture: `simba` (pre-LN residual blocks, the paper's) or `mlp` (CleanRL's two ReLU layers)"""
     hidden_dim: int = 256
     """hidden width (the paper: 256 for DMC, 512 for HumanoidBench)"""
@@ -132,10 +134,9 @@ class Args:
     run_dir: str | None = None
     """run directory (default `runs/{env}__{exp_name}__{seed}__{time}`)"""
     resume: str | None = None
-    """run directory to resume from its `checkpoints/last.pt`"""
+    """run directory to resume from its `checkpoints/last.pt`, with its stored arguments and budget (docs/runs.md)"""
 
 
-ARCHS = ("simba", "mlp")
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -181,15 +182,6 @@ def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
     return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
 
 
-def _adam_moments(opt: torch.optim.Adam, params):
-    """Flat ``exp_avg``, ``exp_avg_sq`` and the step count of a single-group Adam (zeros before its first step)."""
-    st = [opt.state.get(p, {}) for p in params]
-    m = torch.cat([s["exp_avg"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
-    v = torch.cat([s["exp_avg_sq"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
-    step = st[0]["step"].to(torch.float64) if st[0] else torch.zeros((), dtype=torch.float64, device=m.device)
-    return m, v, step  # float64 step: beta ** t in float32 would be off by ~1e-7, visible in 1 - beta2 ** t
-
-
 def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tensor:
     """Diagonal ``P = 1 / (sqrt(v_hat) + eps)`` of Adam's next step, with ``v`` as a step on g_R alone leaves it.
 
@@ -200,48 +192,9 @@ def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tens
     """
     g = opt.param_groups[0]
     beta2, eps = g["betas"][1], g["eps"]
-    _, v, step = _adam_moments(opt, params)
+    _, v, step = adam_moments(opt, params)
     v_hat = (beta2 * v + (1 - beta2) * g_r * g_r) / (1 - beta2 ** (step + 1))
     return 1.0 / (v_hat.sqrt() + eps)
-
-
-def adam_step(opt: torch.optim.Adam, params, grad: torch.Tensor) -> torch.Tensor:
-    """The flat parameter change Adam's next ``step()`` would apply for ``grad`` (nothing is applied)."""
-    g = opt.param_groups[0]
-    (beta1, beta2), eps, lr = g["betas"], g["eps"], g["lr"]
-    m, v, step = _adam_moments(opt, params)
-    t = step + 1
-    m = beta1 * m + (1 - beta1) * grad
-    v = beta2 * v + (1 - beta2) * grad * grad
-    return -lr * (m / (1 - beta1 ** t)) / ((v / (1 - beta2 ** t)).sqrt() + eps)
-
-
-def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, eps: float = 1e-30) -> dict:
-    """What the optimiser actually does with ``update``: first-order effects of its applied step.
-
-    The energy part of the step is ``d_E = step(update) - step(g_R)`` from the same Adam state
-    (momentum common to both cancels). ``dLR_energy = g_R . d_E`` and ``dLE_energy = g_E . d_E``
-    are the first-order changes of L_R and L_E it causes; ``dLR_task = g_R . step(g_R)`` is the
-    task step's own (negative) change of L_R, the scale to read them against. The shares:
-    ``energy_raises_LE`` (``dLE_energy > 0``: the energy step does not descend L_E) and
-    ``energy_moves_LR`` (``|dLR_energy| > 0.1 |dLR_task|``). Gradient parts (from
-    ``actor_gradients(parts=...)``): ``norm_ge_entropy`` = ||alpha grad log pi||,
-    ``norm_ge_critic`` = ||c grad Q_e||, ``cos_ge_parts`` their cosine.
-    """
-    d = lambda x, y: (x.double() @ y.double())  # noqa: E731
-    d_task = adam_step(opt, params, g_r)
-    d_e = adam_step(opt, params, update) - d_task
-    dlr_e, dle_e, dlr_t = d(g_r, d_e), d(g_e, d_e), d(g_r, d_task)
-    h, c = parts["entropy"], parts["energy_critic"]
-    nh, nc = d(h, h).sqrt(), d(c, c).sqrt()
-    out = {
-        "step_dLR_task": dlr_t, "step_dLR_energy": dlr_e, "step_dLE_energy": dle_e,
-        "step_cos_gr_denergy": dlr_e / (d(g_r, g_r).sqrt() * d(d_e, d_e).sqrt()).clamp_min(eps),
-        "step_energy_raises_LE": (dle_e > 0).double(),
-        "step_energy_moves_LR": (dlr_e.abs() > 0.1 * dlr_t.abs()).double(),
-        "norm_ge_entropy": nh, "norm_ge_critic": nc, "cos_ge_parts": d(h, c) / (nh * nc).clamp_min(eps),
-    }
-    return {k: v.float() for k, v in out.items()}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -350,43 +303,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-class ObsNormalizer:
-    """Running mean/variance (parallel Welford, count starts at 1e-4); ``(x - mean) / sqrt(var + 1e-8)``."""
-
-    def __init__(self, dim: int, enabled: bool = True):
-        self.enabled = enabled
-        self.mean = np.zeros(dim)
-        self.var = np.ones(dim)
-        self.count = 1e-4
-
-    def update(self, x: np.ndarray) -> None:
-        if not self.enabled:
-            return
-        x = np.asarray(x, np.float64).reshape(-1, self.mean.size)
-        b_mean, b_var, b = x.mean(0), x.var(0), x.shape[0]
-        delta, tot = b_mean - self.mean, self.count + b
-        self.mean = self.mean + delta * b / tot
-        self.var = (self.var * self.count + b_var * b + delta**2 * self.count * b / tot) / tot
-        self.count = tot
-
-    def torch_stats(self, device):
-        if not self.enabled:
-            return None
-        inv = 1.0 / np.sqrt(self.var + 1e-8)
-        return (torch.as_tensor(self.mean, dtype=torch.float32, device=device),
-                torch.as_tensor(inv, dtype=torch.float32, device=device))
-
-    def state_dict(self):
-        return {"mean": self.mean, "var": self.var, "count": self.count, "enabled": self.enabled}
-
-    def load_state_dict(self, d):
-        self.mean, self.var, self.count, self.enabled = d["mean"], d["var"], d["count"], d["enabled"]
-
-
-def normalize(x: torch.Tensor, stats):
-    return x if stats is None else (x - stats[0]) * stats[1]
-
-
 class ReplayBuffer:
     """Uniform replay of raw observations (normalised at update time with current statistics)."""
 
@@ -409,9 +325,9 @@ class ReplayBuffer:
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, n: int):
+    def sample(self, n: int) -> dict:
         idx = torch.randint(0, self.size, (n,), device=self.device)
-        return self.obs[idx], self.next_obs[idx], self.act[idx], self.rew[idx], self.energy[idx], self.term[idx]
+        return {k: getattr(self, k)[idx] for k in ("obs", "next_obs", "act", "rew", "energy", "term")}
 
     def state_dict(self):
         n = self.size
@@ -426,40 +342,26 @@ class ReplayBuffer:
 
 
 # ----------------------------------------------------------------------------- helpers
-def fail(msg: str):
-    """A one-line error for bad input (no traceback)."""
-    raise SystemExit(f"error: {msg}")
-
-
 def validate(args: Args) -> None:
+    """One-line errors for bad values (tyro already checked the types and the choices)."""
     import envs
 
     if args.env not in envs.list_envs():
         try:
             envs.make_env(args.env)
         except envs.EnvError as e:
-            fail(str(e))
-    if args.energy not in envs.ENERGY_MODES:
-        fail(f"unknown --energy {args.energy!r}; valid choices: {', '.join(envs.ENERGY_MODES)}")
-    if args.arch not in ARCHS:
-        fail(f"unknown --arch {args.arch!r}; valid choices: {', '.join(ARCHS)}")
-    for name in ("total_timesteps", "buffer_size", "batch_size", "hidden_dim", "policy_frequency",
-                 "eval_episodes", "log_every", "print_every"):
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("learning_starts", "eval_every", "checkpoint_every", "actor_blocks", "critic_blocks"):
-        if getattr(args, name) < 0:
-            fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0 or args.alpha < 0:
-        fail("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha >= 0")
+            run_harness.fail(str(e))
+    run_harness.check_ranges(
+        args, at_least_1=("total_timesteps", "buffer_size", "batch_size", "hidden_dim", "policy_frequency",
+                          "eval_episodes", "log_every", "print_every"), unit_interval=("gamma",),
+        non_negative=("learning_starts", "eval_every", "checkpoint_every", "actor_blocks", "critic_blocks",
+                      "alpha", "diag_every"), positive=("tau", "energy_weight"))
+    if args.tau > 1 or not np.isfinite(args.energy_weight):
+        run_harness.fail("need --tau <= 1 and a finite --energy-weight")
     if args.autotune and args.alpha <= 0:
-        fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
-    if not (np.isfinite(args.energy_weight) and args.energy_weight > 0):
-        fail(f"--energy-weight must be a positive number, got {args.energy_weight}")
-    if args.diag_every < 0:
-        fail(f"--diag-every must be >= 0, got {args.diag_every}")
+        run_harness.fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
     if args.small_control and not args.env.startswith("h1-"):
-        fail("--small-control applies to the h1-* tasks only")
+        run_harness.fail("--small-control applies to the h1-* tasks only")
 
 
 def env_options(args: Args) -> dict:
@@ -473,93 +375,9 @@ def make_env(args: Args, seed: int):
     return envs.make_env(args.env, seed=seed, energy=args.energy, energy_weights=weights, **env_options(args))
 
 
-def checkpoint_path(path: str) -> str:
-    """``--resume`` takes a run directory (its ``checkpoints/last.pt``) or a checkpoint file."""
-    return os.path.join(path, "checkpoints", "last.pt") if os.path.isdir(path) else path
-
-
-def load_checkpoint(path: str) -> dict:
-    path = checkpoint_path(path)
-    if not os.path.isfile(path):
-        fail(f"no checkpoint at {path}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # corrupt or truncated file
-        fail(f"cannot read checkpoint {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
-
-
-def save_atomic(obj, path: str) -> None:
-    """Write then rename: a crash mid-write leaves the previous file intact."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def load_policy(ckpt: dict, device="cpu"):
     """Deterministic policy ``obs (N, obs_dim) -> action (N, act_dim)`` from a checkpoint dict."""
-    fields = {f.name for f in dataclasses.fields(Args)}
-    args = Args(**{k: v for k, v in ckpt["args"].items() if k in fields})
-    actor = Actor(ckpt["obs_dim"], ckpt["act_dim"], args).to(device)
-    actor.load_state_dict(ckpt["actor"])
-    actor.eval()
-    norm = ObsNormalizer(ckpt["obs_dim"])
-    norm.load_state_dict(ckpt["obs_rms"])
-    stats = norm.torch_stats(device)
-
-    @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(obs, np.float32), device=device).reshape(-1, ckpt["obs_dim"])
-        return actor.act(normalize(x, stats)).cpu().numpy()
-
-    return policy
-
-
-def evaluate(actor: Actor, stats, args: Args, device, qf: Critics | None = None, energy_scale=None) -> dict:
-    """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time).
-
-    With ``qf`` and ``energy_scale``, also the energy critic's bias: ``Q_e(s_t, a_t)`` at the
-    evaluated states and actions against the Monte-Carlo discounted energy ``sum_k gamma^k
-    e_{t+k}`` of the same episode, over the steps whose discounted tail beyond a time-limit
-    truncation weighs < 1e-3 (all steps of a terminated episode). The critic's targets
-    follow the stochastic policy, so part of the gap is the policy's noise, not critic error.
-    """
-    env = make_env(args, seed=args.seed + 100_000)
-    rets, energies, lengths = [], [], []
-    q_pred = q_mc = 0.0
-    n_q = 0
-    horizon = int(np.ceil(np.log(1e-3) / np.log(args.gamma))) if 0 < args.gamma < 1 else 0
-    for ep in range(args.eval_episodes):
-        obs, _ = env.reset(seed=args.seed + 100_000 + ep)
-        xs, acts, es = [], [], []
-        while True:
-            with torch.no_grad():
-                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats)
-                a = actor.act(x)[0]
-            obs, _, term, trunc, info = env.step(a.cpu().numpy())
-            xs.append(x[0]); acts.append(a); es.append(info["energy"])
-            if term or trunc:
-                ep_info = info["episode"]
-                rets.append(ep_info["r"]); energies.append(ep_info["e"]); lengths.append(ep_info["l"])
-                break
-        n_valid = len(es) if term else max(len(es) - horizon, 0)
-        if qf is not None and energy_scale is not None and n_valid > 0:
-            g = np.zeros(len(es))
-            acc = 0.0
-            for t in range(len(es) - 1, -1, -1):
-                acc = es[t] + args.gamma * acc
-                g[t] = acc
-            with torch.no_grad():
-                q = qf(torch.stack(xs[:n_valid]), torch.stack(acts[:n_valid]))
-                qe = energy_scale * torch.max(q[2], q[3])
-            q_pred += float(qe.sum()); q_mc += float(g[:n_valid].sum()); n_q += n_valid
-    env.close()
-    out = {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
-           "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths))}
-    if n_q:
-        out.update(qe_pred=q_pred / n_q, qe_mc=q_mc / n_q, qe_bias=(q_pred - q_mc) / n_q,
-                   qe_rel_bias=(q_pred - q_mc) / max(abs(q_mc), 1e-12))
-    return out
+    return sac_common.load_policy(ckpt, Args, Actor, device)
 
 
 def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energy_scale, params,
@@ -619,247 +437,207 @@ def assign_flat_grad(params, flat: torch.Tensor) -> None:
 
 
 # ----------------------------------------------------------------------------- training
+class Learner:
+    """The networks, optimisers and entropy coefficient (what the update steps change)."""
+
+    PARTS = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "a_optimizer")
+
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, device):
+        self.args = args
+        self.actor = Actor(obs_dim, act_dim, args).to(device)
+        self.qf = Critics(obs_dim, act_dim, args).to(device)
+        self.qf_target = Critics(obs_dim, act_dim, args).to(device)
+        self.qf_target.load_state_dict(self.qf.state_dict())
+        self.actor_params = list(self.actor.parameters())
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr)
+        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=args.policy_lr)
+        self.target_entropy = -float(act_dim)
+        self.log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
+                                      requires_grad=True)
+        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp()) if self.args.autotune else self.args.alpha
+
+    def state_dict(self) -> dict:
+        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone()}
+
+    def load_state_dict(self, c: dict) -> None:
+        for k in self.PARTS:
+            getattr(self, k).load_state_dict(c[k])
+        with torch.no_grad():
+            self.log_alpha.copy_(c["log_alpha"])
+
+
+def update_critics(L: Learner, data: dict, stats, energy_scale: float) -> dict:
+    """One TD step of the four critics on the batch; returns the logged values."""
+    args, alpha = L.args, L.alpha()
+    n_obs, n_next = normalize(data["obs"], stats), normalize(data["next_obs"], stats)
+    with torch.no_grad():
+        next_a, next_logp = L.actor.sample(n_next)
+        qt = L.qf_target(n_next, next_a)
+        not_done = 1.0 - data["term"]
+        target_r = data["rew"] + args.gamma * not_done * (torch.min(qt[0], qt[1]) - alpha * next_logp)
+        target_e = data["energy"] / energy_scale + args.gamma * not_done * torch.max(qt[2], qt[3])
+        targets = torch.stack([target_r, target_r, target_e, target_e])
+    q = L.qf(n_obs, data["act"])
+    per_member = ((q - targets) ** 2).mean(1)
+    L.q_optimizer.zero_grad(set_to_none=True)
+    per_member.sum().backward()
+    skipped = not run_harness.step_if_finite(L.q_optimizer)
+    q_vals = q.detach().mean(1)
+    return {**{f"losses/{n}": per_member[i].detach() for i, n in enumerate(("qf1_loss", "qf2_loss", "qfe1_loss", "qfe2_loss"))},
+            "losses/qf_r_values": q_vals[:2].mean(), "losses/qf_e_values": energy_scale * q_vals[2:].mean(),
+            "skipped": int(skipped)}
+
+
+def update_actor(L: Learner, data: dict, stats, energy_scale: float, diagnose: bool) -> dict:
+    """PCGrad+: g_R and g_E from one forward pass, projected on conflict, summed, handed to Adam; then alpha."""
+    args, n_obs = L.args, normalize(data["obs"], stats)
+    parts = {} if diagnose else None
+    # ALGO LOGIC: the two actor gradients, PCGrad+'s projection on conflict, the sum, the step
+    g_r, g_e, loss_r, loss_e, logp = actor_gradients(L.actor, L.qf, n_obs, L.alpha(), energy_scale, L.actor_params,
+                                                     args.energy_loss, args.energy_units, parts)
+    precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
+    update, st = pcgrad_project(g_r, g_e, precond)
+    if diagnose:
+        st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts))
+    assign_flat_grad(L.actor_params, update)
+    skipped = not run_harness.step_if_finite(L.actor_optimizer, L.actor_params)
+    if args.autotune:
+        alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
+        L.a_optimizer.zero_grad()
+        alpha_loss.backward()
+        skipped |= not run_harness.step_if_finite(L.a_optimizer)
+    tags = {"conflict": "conflict_frac", "cos": "cos_gr_ge"}
+    return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e, "skipped": int(skipped),
+            **{f"pcgrad/{tags.get(k, k)}": v for k, v in st.items()}}
+
+
 def main(args: Args) -> None:
-    import envs  # noqa: F401  (validates and builds envs)
-    from torch.utils.tensorboard import SummaryWriter
+    import envs
 
-    resume_ckpt = None
-    if args.resume:
-        resume_ckpt = load_checkpoint(args.resume)
-        if resume_ckpt.get("script") != SCRIPT or "actor_optimizer" not in resume_ckpt:
-            fail(f"{checkpoint_path(args.resume)} is not a full {SCRIPT} checkpoint (use checkpoints/last.pt)")
-        # continue with the saved settings; only the step budget may be extended
-        run_dir = args.resume if os.path.isdir(args.resume) else resume_ckpt["args"]["run_dir"]
-        args = Args(**{**resume_ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps,
-                       "run_dir": run_dir})
+    args, ckpt = run_harness.resume_args(args, SCRIPT)
     validate(args)
-    run_dir = args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    args.run_dir = run_dir
-    os.makedirs(run_dir, exist_ok=True)
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
+    run_harness.seed_everything(args.seed, args.torch_deterministic)
+    device = run_harness.pick_device(args.cuda)
     env = make_env(args, seed=args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor = Actor(obs_dim, act_dim, args).to(device)
-    qf = Critics(obs_dim, act_dim, args).to(device)
-    qf_target = Critics(obs_dim, act_dim, args).to(device)
-    qf_target.load_state_dict(qf.state_dict())
-    actor_params = list(actor.parameters())
-    q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr)
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.policy_lr)
-    target_entropy = -float(act_dim)
-    log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
-                             requires_grad=True)
-    a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    alpha = float(log_alpha.detach().exp()) if args.autotune else args.alpha
+    L = Learner(args, obs_dim, act_dim, device)
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
-    energy_scale = None  # set when learning starts
-    start_step, best_eval, diag = 0, -np.inf, {}
+    s = {"global_step": 0, "energy_scale": None, "best_eval": -np.inf, "skipped_updates": 0, "physics_resets": 0}
     obs, _ = env.reset(seed=args.seed)
-
-    if resume_ckpt is not None:
-        c = resume_ckpt
-        actor.load_state_dict(c["actor"]); qf.load_state_dict(c["qf"]); qf_target.load_state_dict(c["qf_target"])
-        actor_optimizer.load_state_dict(c["actor_optimizer"]); q_optimizer.load_state_dict(c["q_optimizer"])
-        a_optimizer.load_state_dict(c["a_optimizer"])
-        with torch.no_grad():
-            log_alpha.copy_(c["log_alpha"])
-        alpha = float(log_alpha.detach().exp()) if args.autotune else args.alpha
-        obs_rms.load_state_dict(c["obs_rms"])
-        if c.get("buffer") is None:
+    if ckpt is not None:
+        L.load_state_dict(ckpt)
+        obs_rms.load_state_dict(ckpt["obs_rms"])
+        if ckpt.get("buffer") is None:
             print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
         else:
-            rb.load_state_dict(c["buffer"])
-        rng.bit_generator.state = c["rng"]
-        random.setstate(c["py_random"]); np.random.set_state(c["np_random"]); torch.set_rng_state(c["torch_rng"])
-        if device.type == "cuda" and c.get("cuda_rng") is not None:
-            torch.cuda.set_rng_state(c["cuda_rng"])
-        env = envs.restore_env(env, c["env_state"])
-        obs, energy_scale, best_eval = c["obs"], c["energy_scale"], c["best_eval"]
-        start_step = c["global_step"]
-        done_file = os.path.join(run_dir, "DONE")
-        if start_step < args.total_timesteps and os.path.exists(done_file):
-            os.remove(done_file)  # the run is being extended: not done until it reaches the new budget
-        print(f"resumed {run_dir} at step {start_step}")
+            rb.load_state_dict(ckpt["buffer"])
+        run_harness.set_rng_state(ckpt["rng"], device, warmup=rng)
+        env, obs = envs.restore_env(env, ckpt["env_state"]), ckpt["obs"]
+        s = {k: ckpt[k] for k in s}
+    writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
+                                  s["global_step"], ckpt is not None, device)
+    slow = device.type == "cpu" and args.arch == "simba" and args.total_timesteps >= 1_000_000
+    progress = run_harness.Progress(args.total_timesteps, s["global_step"], args.print_every, estimate_after=15.0,
+                                    hint="; the paper's SimBa settings on a CPU: try `--arch mlp --total-timesteps "
+                                    "100000` for a quick look" if slow else "")
 
-    # on resume, drop what a crashed session logged past the checkpoint (its evaluation at the
-    # checkpoint step itself was logged before the checkpoint was written, so it stays)
-    writer = SummaryWriter(run_dir, purge_step=start_step + 1 if resume_ckpt is not None else None)
-    if resume_ckpt is None:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-            f"|{k}|{v}|" for k, v in vars(args).items()))
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            fail("--track needs wandb: pip install wandb")
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=os.path.basename(run_dir), save_code=True)
-
-    def checkpoint(step: int, path: str, full: bool) -> None:
-        c = {"script": SCRIPT, "args": vars(args), "global_step": step, "env_id": args.env,
-             "env_options": env_options(args), "obs_dim": obs_dim, "act_dim": act_dim,
-             "actor": actor.state_dict(), "obs_rms": obs_rms.state_dict(), "energy_scale": energy_scale,
-             "best_eval": best_eval}
+    def checkpoint(path: str, full: bool) -> None:
+        c = {"script": SCRIPT, "args": asdict(args), **s, "env_id": args.env, "env_options": env_options(args),
+             "obs_dim": obs_dim, "act_dim": act_dim, "actor": L.actor.state_dict(), "obs_rms": obs_rms.state_dict()}
         if full:
-            c.update(qf=qf.state_dict(), qf_target=qf_target.state_dict(),
-                     actor_optimizer=actor_optimizer.state_dict(), q_optimizer=q_optimizer.state_dict(),
-                     a_optimizer=a_optimizer.state_dict(), log_alpha=log_alpha.detach().clone(),
-                     buffer=rb.state_dict() if args.checkpoint_buffer else None, rng=rng.bit_generator.state,
-                     py_random=random.getstate(), np_random=np.random.get_state(), torch_rng=torch.get_rng_state(),
-                     cuda_rng=torch.cuda.get_rng_state() if device.type == "cuda" else None,
-                     env_state=envs.env_state(env), obs=obs)
-        save_atomic(c, path)
+            c.update(L.state_dict(), resumable=True, buffer=rb.state_dict() if args.checkpoint_buffer else None,
+                     rng=run_harness.rng_state(device, warmup=rng), env_state=envs.env_state(env), obs=obs)
+        run_harness.save_atomic(c, path)
 
-    def update_critics(stats):
-        b_obs, b_next, b_act, b_rew, b_en, b_term = rb.sample(args.batch_size)
-        n_obs, n_next = normalize(b_obs, stats), normalize(b_next, stats)
-        with torch.no_grad():
-            next_a, next_logp = actor.sample(n_next)
-            qt = qf_target(n_next, next_a)
-            not_done = 1.0 - b_term
-            target_r = b_rew + args.gamma * not_done * (torch.min(qt[0], qt[1]) - alpha * next_logp)
-            target_e = b_en / energy_scale + args.gamma * not_done * torch.max(qt[2], qt[3])
-            targets = torch.stack([target_r, target_r, target_e, target_e])
-        q = qf(n_obs, b_act)
-        per_member = ((q - targets) ** 2).mean(1)
-        q_optimizer.zero_grad(set_to_none=True)
-        per_member.sum().backward()
-        q_optimizer.step()
-        return n_obs, per_member.detach(), q.detach().mean(1)
-
-    def update_actor(n_obs, diagnose: bool):
-        """PCGrad+: g_R and g_E from one forward pass, projected on conflict, summed, handed to Adam."""
-        parts = {} if diagnose else None
-        g_r, g_e, loss_r, loss_e, logp = actor_gradients(actor, qf, n_obs, alpha, energy_scale, actor_params,
-                                                         args.energy_loss, args.energy_units, parts)
-        precond = adam_precond(actor_optimizer, actor_params, g_r) if args.projection == "adam" else None
-        update, st = pcgrad_project(g_r, g_e, precond)
-        if diagnose:
-            st.update(step_diagnostics(actor_optimizer, actor_params, g_r, g_e, update, parts))
-        assign_flat_grad(actor_params, update)
-        actor_optimizer.step()
-        return loss_r, loss_e, logp, st
-
-    def accumulate(name, value):
-        s, n = diag.get(name, (0.0, 0))
-        diag[name] = (s + value, n + 1)
-
-    start_time = time.time()
-    last_ep = {}
-    loss_r = loss_e = torch.tensor(float("nan"))
-    for global_step in range(start_step, args.total_timesteps):
+    start_time, logs, diag = time.time(), {}, {}
+    if s["global_step"] >= args.learning_starts:
+        progress.mark()
+    for global_step in range(s["global_step"], args.total_timesteps):
         obs_rms.update(obs)
         if global_step < args.learning_starts:
             action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         else:
             with torch.no_grad():
-                stats = obs_rms.torch_stats(device)
-                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats)
-                action = actor.sample(x)[0][0].cpu().numpy()
+                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), obs_rms.torch_stats(device))
+                action = L.actor.sample(x)[0][0].cpu().numpy()
         next_obs, reward, terminated, truncated, info = env.step(action)
+        s["physics_resets"] += int(bool(info.get("physics_unstable", False)))
         if "episode" in info:
             ep = info["episode"]
-            last_ep = ep
-            writer.add_scalar("charts/episodic_return", ep["r"], global_step)
-            writer.add_scalar("charts/episodic_length", ep["l"], global_step)
-            writer.add_scalar("charts/episodic_energy", ep["e"], global_step)
-            writer.add_scalar("charts/episodic_energy_per_step", ep["e_mean"], global_step)
+            for tag, key in (("episodic_return", "r"), ("episodic_length", "l"), ("episodic_energy", "e"),
+                             ("episodic_energy_per_step", "e_mean")):
+                writer.add_scalar(f"charts/{tag}", ep[key], global_step)
+            progress.latest.update({"return": ep["r"], "energy": ep["e_mean"]})
         rb.add(obs, next_obs, action, reward, info["energy"], terminated)
         obs = next_obs
         if terminated or truncated:
             obs, _ = env.reset()
 
+        # ALGO LOGIC: critic step every env step, delayed actor steps, target networks
         if global_step >= args.learning_starts:
-            if energy_scale is None:
-                energy_scale = max(float(rb.energy[:rb.size].mean()), 1e-6)
+            if s["energy_scale"] is None:
+                s["energy_scale"] = max(float(rb.energy[:rb.size].mean()), 1e-6)
+                progress.mark()
             stats = obs_rms.torch_stats(device)
-            n_obs, q_losses, q_vals = update_critics(stats)
+            data = rb.sample(args.batch_size)
+            logs.update(update_critics(L, data, stats, s["energy_scale"]))
+            s["skipped_updates"] += logs.pop("skipped")
             if global_step % args.policy_frequency == 0:
                 diagnose = bool(args.diag_every) and global_step % args.diag_every == 0
                 for _ in range(args.policy_frequency):
-                    loss_r, loss_e, logp, st = update_actor(n_obs, diagnose)
-                    for k, v in st.items():
-                        accumulate(k, v)
-                    if args.autotune:
-                        alpha_loss = (-log_alpha.exp() * (logp + target_entropy)).mean()
-                        a_optimizer.zero_grad()
-                        alpha_loss.backward()
-                        a_optimizer.step()
-                        alpha = float(log_alpha.detach().exp())
+                    out = update_actor(L, data, stats, s["energy_scale"], diagnose)
+                    s["skipped_updates"] += out.pop("skipped")
+                    for k, v in out.items():
+                        if k.startswith("pcgrad/"):
+                            diag.setdefault(k, []).append(v)
+                        else:
+                            logs[k] = v
             if global_step % args.target_network_frequency == 0:
                 with torch.no_grad():
-                    for p, tp in zip(qf.parameters(), qf_target.parameters()):
+                    for p, tp in zip(L.qf.parameters(), L.qf_target.parameters()):
                         tp.lerp_(p, args.tau)
             if global_step % args.log_every == 0:
-                for i, name in enumerate(("qf1_loss", "qf2_loss", "qfe1_loss", "qfe2_loss")):
-                    writer.add_scalar(f"losses/{name}", q_losses[i].item(), global_step)
-                writer.add_scalar("losses/qf_r_values", q_vals[:2].mean().item(), global_step)
-                writer.add_scalar("losses/qf_e_values", energy_scale * q_vals[2:].mean().item(), global_step)
-                writer.add_scalar("losses/actor_loss", loss_r.item(), global_step)
-                writer.add_scalar("losses/actor_loss_energy", loss_e.item(), global_step)
-                writer.add_scalar("losses/alpha", alpha, global_step)
-                writer.add_scalar("losses/energy_scale", energy_scale, global_step)
-                for k, (s, n) in diag.items():
-                    tag = {"conflict": "conflict_frac", "cos": "cos_gr_ge"}.get(k, k)
-                    writer.add_scalar(f"pcgrad/{tag}", float(s) / n, global_step)
-                diag.clear()
-                sps = int((global_step + 1 - start_step) / (time.time() - start_time))
-                writer.add_scalar("charts/SPS", sps, global_step)
+                sps = int((global_step + 1 - progress.start) / (time.time() - start_time))
+                log_scalars(writer, global_step, logs, diag, L, s, sps)
 
-        step = global_step + 1
-        if step % args.print_every == 0:
-            sps = int((step - start_step) / (time.time() - start_time))
-            print(f"step={step} return={last_ep.get('r', float('nan')):.2f} "
-                  f"energy/step={last_ep.get('e_mean', float('nan')):.3f} SPS={sps}", flush=True)
+        step = s["global_step"] = global_step + 1
+        progress.update(step)
         if (args.eval_every and step % args.eval_every == 0) or step == args.total_timesteps:
-            ev = evaluate(actor, obs_rms.torch_stats(device), args, device, qf, energy_scale)
+            ev = sac_common.evaluate(L.actor, obs_rms.torch_stats(device), args, device, make_env, L.qf, s["energy_scale"])
             for k, v in ev.items():
                 writer.add_scalar(f"eval/{k}", v, step)
-            print(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}", flush=True)
-            if ev["return"] > best_eval:
-                best_eval = ev["return"]
-                checkpoint(step, os.path.join(run_dir, "checkpoints", "best.pt"), full=False)
+            progress.write(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}")
+            if ev["return"] > s["best_eval"]:
+                s["best_eval"] = ev["return"]
+                checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"), full=False)
         if (args.checkpoint_every and step % args.checkpoint_every == 0) or step == args.total_timesteps:
-            checkpoint(step, os.path.join(run_dir, "checkpoints", "last.pt"), full=True)
+            checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"), full=True)
 
     env.close()
+    progress.close()
     writer.close()
-    with open(os.path.join(run_dir, "DONE"), "w") as f:
-        f.write(f"{args.total_timesteps}\n")
-    print(f"done: {run_dir}")
+    run_harness.mark_done(args.run_dir, args.total_timesteps)
+    print(f"done: {args.run_dir}")
 
 
-def parse_cli(argv=None) -> Args:
-    """tyro, with its boxed parse errors folded into one line."""
-    import contextlib
-    import io
-
-    import tyro
-
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):
-            return tyro.cli(Args, args=argv)
-    except SystemExit as e:
-        if not e.code:  # --help
-            sys.stderr.write(err.getvalue())
-            raise
-        body = []
-        for line in err.getvalue().splitlines()[1:]:
-            line = line.strip(" \u2502\u256d\u256e\u2570\u256f")
-            if line.startswith("\u2500"):
-                break
-            body.append(line)
-        fail(" ".join(b for b in body if b) + " (see --help)")
+def log_scalars(writer, step: int, logs: dict, diag: dict, L: Learner, s: dict, sps: int) -> None:
+    """The log-interval scalars: the latest losses, the projection's diagnostics averaged since the
+    last interval, alpha, the energy scale, the fault counters and SPS."""
+    for k, v in logs.items():
+        writer.add_scalar(k, float(v), step)
+    for k, vs in diag.items():
+        writer.add_scalar(k, float(torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in vs]).mean()), step)
+    diag.clear()
+    for tag, v in (("losses/alpha", L.alpha()), ("losses/energy_scale", s["energy_scale"]),
+                   ("losses/skipped_updates", s["skipped_updates"]), ("charts/physics_resets", s["physics_resets"]),
+                   ("charts/SPS", sps)):
+        writer.add_scalar(tag, v, step)
 
 
 if __name__ == "__main__":
-    main(parse_cli())
+    main(run_harness.parse_cli(Args))
