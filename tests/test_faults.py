@@ -111,6 +111,10 @@ KILL_RUNS = {
                        "--actor-hidden", "32", "32", "--critic-hidden", "32", "--disc-hidden", "32", "16",
                        "--disc-batch-size", "32", "--no-cuda", "--env-threads", "1", "--num-threads", "1",
                        "--eval-every", "0", "--total-timesteps", "1280", "--checkpoint-every", "128"],
+    "sac_pegrad": ["--env", "cartpole-balance", "--arch", "mlp", "--hidden-dim", "32", "--batch-size", "32",
+                   "--buffer-size", "2000", "--total-timesteps", "1600", "--learning-starts", "400",
+                   "--eval-every", "0", "--eval-episodes", "1", "--checkpoint-every", "200",
+                   "--print-every", "100", "--log-every", "50", "--no-cuda"],
 }
 
 
@@ -181,3 +185,61 @@ def test_sigkill_at_random_points_then_resume_is_bit_equal(tmp_path, script):
     diff = [p for k in a for p in _tensors_equal(a[k], b[k], k)]
     assert not diff, diff
     assert a["global_step"] == b["global_step"]
+
+
+# ------------------------------------------------------------------------------ SAC: NaN gradient, physics resets
+SAC_TINY = dict(env="cartpole-balance", arch="mlp", hidden_dim=32, batch_size=32, total_timesteps=700,
+                learning_starts=400, eval_every=0, eval_episodes=1, log_every=50, print_every=10_000,
+                checkpoint_every=0, cuda=False)
+
+
+def _scalars(run_dir):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ea = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    ea.Reload()
+    return {t: [(e.step, e.value) for e in ea.Scalars(t)] for t in ea.Tags()["scalars"]}
+
+
+@pytest.mark.parametrize("name", ["sac_pegrad", "sac_pcgrad"])
+def test_sac_injected_nan_gradient_skips_the_step_and_the_run_goes_on(tmp_path, monkeypatch, name):
+    import importlib
+    module = importlib.import_module(name)
+    real, calls = module.actor_gradients, {"n": 0}
+
+    def poisoned(*a, **k):
+        g_r, g_e, *rest = real(*a, **k)
+        calls["n"] += 1
+        if calls["n"] == 5:
+            g_e = g_e.clone()
+            g_e[0] = float("nan")
+        return (g_r, g_e, *rest)
+
+    monkeypatch.setattr(module, "actor_gradients", poisoned)
+    module.main(module.Args(**SAC_TINY, run_dir=str(tmp_path)))
+    ck = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    assert calls["n"] > 5 and all(torch.isfinite(v).all() for v in ck["actor"].values())
+    assert ck["skipped_updates"] == 1
+    s = _scalars(tmp_path)
+    assert s["losses/skipped_updates"][-1][1] == 1.0 and (tmp_path / "DONE").exists()
+
+
+def test_sac_counts_physics_resets_and_goes_on(tmp_path, monkeypatch):
+    import sac_pegrad
+    real = sac_pegrad.make_env
+
+    def with_a_nan_action(args, seed):
+        env = real(args, seed)
+        step, n = env.step, {"k": 0}
+
+        def faulty(action):
+            n["k"] += 1
+            return step(np.full_like(action, np.nan) if n["k"] in (450, 600) else action)
+
+        env.step = faulty
+        return env
+
+    monkeypatch.setattr(sac_pegrad, "make_env", with_a_nan_action)
+    sac_pegrad.main(sac_pegrad.Args(**SAC_TINY, run_dir=str(tmp_path)))
+    s = _scalars(tmp_path)
+    assert s["charts/physics_resets"][-1][1] == 2.0 and (tmp_path / "DONE").exists()
+    assert torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)["physics_resets"] == 2
