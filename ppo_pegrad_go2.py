@@ -800,4 +800,4 @@ def main(args: Args) -> str:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    run_harness.run_script(main, Args, validate)

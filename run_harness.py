@@ -208,6 +208,7 @@ def open_run(args, default_dir: str, start_step: int, resumed: bool, device=None
                    id=re.sub(r"[^A-Za-z0-9_-]", "_", os.path.basename(os.path.normpath(args.run_dir)))[-64:],
                    resume="allow", save_code=True)
     writer = SummaryWriter(args.run_dir, purge_step=start_step + 1 if resumed else None)
+    _RUN["run_dir"] = args.run_dir
     if not resumed:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
             f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
@@ -285,57 +286,73 @@ def _fmt_duration(s: float) -> str:
 
 
 class Progress:
-    """Progress of a run: a tqdm bar on a terminal (step, SPS, ETA, latest return and energy,
-    refreshed from the first step), one status line per ``print_every`` steps otherwise.
+    """Progress of a run: a tqdm bar on a terminal (step, SPS and ETA over the last ~30 s, latest
+    return and energy per step; redrawn at least every second from the first step), one status
+    line per ``print_every`` steps otherwise.
 
     ``update(step, **latest)`` after every env step (``step`` = steps done); ``write(line)``
-    prints without breaking the bar; ``mark()`` starts the window that :meth:`update` uses to
-    print one duration estimate (``estimate_after`` seconds later, with ``hint`` appended).
+    prints without breaking the bar; ``mark()`` starts a new phase (e.g. learning after the
+    random warm-up): rates restart there, and ``estimate_after`` seconds later one line estimates
+    the remaining time (with ``hint`` appended).
     """
 
     def __init__(self, total: int, start: int = 0, print_every: int = 10_000, interactive: bool | None = None,
-                 hint: str = "", estimate_after: float = 20.0):
+                 hint: str = "", estimate_after: float = 20.0, window: float = 30.0, phase: str = ""):
         self.total, self.start, self.print_every = total, start, max(1, print_every)
         self.interactive = sys.stderr.isatty() if interactive is None else interactive
         self.latest: dict = {}
         self.t0 = time.time()
-        self._mark = None
-        self._estimated = False
-        self.hint, self.estimate_after = hint, estimate_after
-        self._last_post = 0.0
+        self._mark, self._estimated = None, False
+        self.hint, self.estimate_after, self.window = hint, estimate_after, window
+        self._hist = [(self.t0, start)]  # (time, step) samples, about one a second
+        self._last_draw = 0.0
         self.bar = None
         if self.interactive:
             from tqdm import tqdm
-            self.bar = tqdm(total=total, initial=start, unit="step", unit_scale=True, dynamic_ncols=True,
-                            mininterval=0.5, smoothing=0.05, file=sys.stderr)
-        self.step = start
+            self.bar = tqdm(total=total, initial=start, unit="step", dynamic_ncols=True, miniters=1,
+                            mininterval=0.5, file=sys.stderr, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
+                            "[{elapsed}{postfix}]")
+        self.step, self.phase = start, phase
+        _RUN["progress"] = self
 
     def sps(self) -> float:
-        return (self.step - self.start) / max(time.time() - self.t0, 1e-9)
+        """Steps/s over the last ``window`` seconds of the current phase."""
+        t, s = self._hist[0]
+        return (self.step - s) / max(time.time() - t, 1e-9)
 
     def _status(self) -> str:
-        r, e = self.latest.get("return", float("nan")), self.latest.get("energy", float("nan"))
-        return f"return={r:.2f} energy/step={e:.3f}"
+        if "return" not in self.latest:
+            return "no episode finished yet"
+        return f"return={self.latest['return']:.2f} energy/step={self.latest.get('energy', float('nan')):.3f}"
 
-    def mark(self) -> None:
+    def mark(self, phase: str = "") -> None:
         self._mark = (time.time(), self.step)
+        self._hist = [self._mark]
+        self.phase = phase
 
     def update(self, step: int, **latest) -> None:
         prev, self.step = self.step, step
         self.latest.update({k: v for k, v in latest.items() if v is not None})
         now = time.time()
+        if now - self._hist[-1][0] >= 1.0:
+            self._hist.append((now, step))
+            while len(self._hist) > 2 and now - self._hist[1][0] >= self.window:
+                self._hist.pop(0)
         if self.bar is not None:
             self.bar.update(step - prev)
-            if now - self._last_post > 1.0:
-                self.bar.set_postfix_str(self._status(), refresh=False)
-                self._last_post = now
+            if now - self._last_draw >= 1.0:
+                sps = self.sps()
+                eta = _fmt_duration((self.total - step) / sps) if sps > 0 else "?"
+                phase = f"{self.phase}, " if self.phase else ""
+                self.bar.set_postfix_str(f"{phase}{sps:.3g} steps/s, ETA {eta}, {self._status()}")
+                self._last_draw = now
         elif step // self.print_every > prev // self.print_every:
             print(f"step={step} {self._status()} SPS={int(self.sps())}", flush=True)
         if self._mark is not None and not self._estimated and now - self._mark[0] >= self.estimate_after:
             self._estimated = True
             rate = (step - self._mark[1]) / (now - self._mark[0])
             left = (self.total - step) / max(rate, 1e-9)
-            self.write(f"estimate: {rate:.0f} steps/s on this machine, about {_fmt_duration(left)} for the "
+            self.write(f"estimate: {rate:.3g} steps/s on this machine, about {_fmt_duration(left)} for the "
                        f"remaining {self.total - step:,} steps{self.hint}")
 
     def write(self, line: str) -> None:
@@ -347,3 +364,23 @@ class Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+_RUN = {}  # the run being trained (for the Ctrl-C line)
+
+
+def run_script(main, args_cls, validate=None) -> None:
+    """``main(parse_cli(args_cls))``; Ctrl-C ends with one line saying how to resume, not a traceback."""
+    try:
+        main(parse_cli(args_cls, validate=validate))
+    except KeyboardInterrupt:
+        if _RUN.get("progress") is not None:
+            _RUN["progress"].close()
+        d = _RUN.get("run_dir")
+        last = os.path.join(d, "checkpoints", "last.pt") if d else None
+        if last and os.path.isfile(last):
+            where = f"resume from its last checkpoint: python {sys.argv[0]} --resume {d}"
+        else:
+            where = "no checkpoint was written yet"
+        print(f"\ninterrupted: {d or 'no run directory yet'}; {where}", file=sys.stderr)
+        raise SystemExit(130)

@@ -563,6 +563,7 @@ def main(args: Args) -> None:
                                   s["global_step"], ckpt is not None, device)
     slow = device.type == "cpu" and args.arch == "simba" and args.total_timesteps >= 1_000_000
     progress = run_harness.Progress(args.total_timesteps, s["global_step"], args.print_every, estimate_after=15.0,
+                                    phase=f"random warm-up to step {args.learning_starts:,}",
                                     hint="; the paper's SimBa settings on a CPU: try `--arch mlp --total-timesteps "
                                     "100000` for a quick look" if slow else "")
 
@@ -576,7 +577,7 @@ def main(args: Args) -> None:
 
     start_time, logs, diag = time.time(), {}, {}
     if s["global_step"] >= args.learning_starts:
-        progress.mark()
+        progress.mark("learning")
     for global_step in range(s["global_step"], args.total_timesteps):
         obs_rms.update(obs)
         if global_step < args.learning_starts:
@@ -602,7 +603,7 @@ def main(args: Args) -> None:
         if global_step >= args.learning_starts:
             if s["energy_scale"] is None:
                 s["energy_scale"] = max(float(rb.energy[:rb.size].mean()), 1e-6)
-                progress.mark()
+                progress.mark("learning")
             stats = obs_rms.torch_stats(device)
             data = rb.sample(args.batch_size)
             logs.update(update_critics(L, data, stats, s["energy_scale"]))
@@ -660,4 +661,4 @@ def log_scalars(writer, step: int, logs: dict, diag: dict, L: Learner, s: dict, 
 
 
 if __name__ == "__main__":
-    main(run_harness.parse_cli(Args))
+    run_harness.run_script(main, Args)
