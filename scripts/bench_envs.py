@@ -22,6 +22,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import envs  # noqa: E402
+from bench_timing import run_wrapped  # noqa: E402,F401  (the one timing loop of the wrapped envs)
 
 
 def run_raw(domain: str, task: str, actions: np.ndarray) -> float:
@@ -37,18 +38,6 @@ def run_raw(domain: str, task: str, actions: np.ndarray) -> float:
         if ts.last():
             env.reset()
     return len(ctrls) / (time.perf_counter() - t0)
-
-
-def run_wrapped(env_id: str, actions: np.ndarray, seed: int = 0) -> float:
-    """Steps/s of ``envs.make_env(env_id)`` replaying ``actions`` (resets included)."""
-    env = envs.make_env(env_id, seed=seed)
-    env.reset()
-    t0 = time.perf_counter()
-    for a in actions:
-        _, _, term, trunc, _ = env.step(a)
-        if term or trunc:
-            env.reset()
-    return len(actions) / (time.perf_counter() - t0)
 
 
 def main() -> None:

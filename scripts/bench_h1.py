@@ -8,7 +8,7 @@ included, as in training) next to bare MuJoCo on the same model in the same
 run (the machine's load moves both), and the mean return (+- std), length and energy
 per step of a uniform-random policy and of a zero-torque policy, for the
 default reward (no small_control) and HumanoidBench's (``reward_hb``).
-``bench_env(env_id, steps)`` is importable (e.g. from scripts/bench_envs.py).
+``bench_env(env_id, steps)`` and ``bench_raw(task, steps)`` are importable (scripts/bench_envs.py uses ``bench_raw``).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ TASKS = ("stand", "walk", "run", "sit_simple")
 
 def bench_env(env_id: str, steps: int = 5000, seed: int = 0) -> float:
     """Env steps per second of ``envs.make_env(env_id)`` under random actions (resets included)."""
-    from bench_envs import run_wrapped
+    from bench_timing import run_wrapped
 
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, (steps,) + envs.make_env(env_id).action_space.shape).astype(np.float32)
