@@ -636,9 +636,10 @@ def update_critics(L: Learner, args: Args, mb: dict, objs) -> dict:
     else:
         v_loss = 0.5 * ((newv - mb["ret"]) ** 2).mean(0)
     L.critic_opt.zero_grad()
-    (args.vf_coef * v_loss.sum()).backward()
+    loss = args.vf_coef * v_loss.sum()
+    loss.backward()
     nn.utils.clip_grad_norm_(L.critics.parameters(), args.max_grad_norm)
-    skipped = not run_harness.step_if_finite(L.critic_opt)
+    skipped = not run_harness.step_if_finite(L.critic_opt, loss=loss)
     return {**{f"value_loss_{o}": v_loss[k].detach() for k, o in enumerate(objs)}, "skipped_updates": float(skipped)}
 
 
@@ -648,7 +649,7 @@ def update_disc(L: Learner, args: Args, pol_s, pol_s2, demo_s, demo_s2) -> dict:
     d_loss, dd = discriminator_loss(L.disc, f(demo_s), f(demo_s2), pol_s, pol_s2, args.disc_grad_penalty)
     L.disc_opt.zero_grad()
     d_loss.backward()
-    skipped = not run_harness.step_if_finite(L.disc_opt)
+    skipped = not run_harness.step_if_finite(L.disc_opt, loss=d_loss)
     return {"disc_loss": d_loss.detach(), **{f"disc_{k}": v for k, v in dd.items()}, "skipped_updates": float(skipped)}
 
 
@@ -721,7 +722,7 @@ def main(args: Args) -> str:
                                   s["global_step"], ckpt is not None, device)
     progress = run_harness.Progress(num_iterations * batch_size, s["global_step"], print_every=10 ** 18)
 
-    def checkpoint(path: str) -> dict:
+    def checkpoint(path: str, next_obs, amp_prev) -> dict:  # the loop's state comes in as arguments
         ck = {"script": SCRIPT, "resumable": True, "args": asdict(args), **s, "env_id": ENV_ID,
               "env_options": env_options(args), "obs_dim": obs_dim, "act_dim": act_dim, "objectives": objs,
               **L.state_dict(), "env_state": envs.env_state(venv), "next_obs": next_obs, "amp_prev": amp_prev,
@@ -731,7 +732,7 @@ def main(args: Args) -> str:
 
     times = {"steps": 0, "train": 0.0}
 
-    def run_eval(step: int) -> None:
+    def run_eval(step: int, carry) -> None:
         pol = load_policy({"args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim, **L.state_dict()}, device)
         m = evaluate(pol, args, seed=args.seed + 1000)
         progress.write(format_protocols(m, step))
@@ -739,7 +740,7 @@ def main(args: Args) -> str:
             writer.add_scalar(f"eval/{k}", m[k], step)
         if m["return"] > s["best_return"]:
             s["best_return"] = m["return"]
-            checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"))
+            checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"), *carry)
 
     ck_every = max(args.checkpoint_every, 1)
     while s["iteration"] < num_iterations:
@@ -782,14 +783,14 @@ def main(args: Args) -> str:
         progress.write(f"iter {s['iteration']}/{num_iterations} {line}")
         if args.eval_every > 0 and s["global_step"] - s["last_eval_step"] >= args.eval_every:
             s["last_eval_step"] = s["global_step"]
-            run_eval(s["global_step"])
+            run_eval(s["global_step"], (next_obs, amp_prev))
         if s["global_step"] // ck_every > (s["global_step"] - batch_size) // ck_every:
-            checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"))
+            checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"), next_obs, amp_prev)
 
     if args.eval_every > 0 and s["last_eval_step"] != s["global_step"] and s["global_step"] > 0:
         s["last_eval_step"] = s["global_step"]
-        run_eval(s["global_step"])
-    final = checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"))
+        run_eval(s["global_step"], (next_obs, amp_prev))
+    final = checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"), next_obs, amp_prev)
     if args.export:
         from export_policy import export_policy
         progress.write(f"exported: {export_policy(final, os.path.join(args.run_dir, 'export'))['files']}")

@@ -264,12 +264,13 @@ def grads_finite(params) -> bool:
     return bool(torch.isfinite(torch.stack(torch._foreach_norm(grads)).sum()))
 
 
-def step_if_finite(optimizer, params=None) -> bool:
-    """``optimizer.step()`` unless a gradient is NaN/inf (then the gradients are dropped and the
-    weights and the optimiser state stay as they are). Returns whether it stepped."""
+def step_if_finite(optimizer, params=None, loss=None) -> bool:
+    """``optimizer.step()`` unless a gradient (or the ``loss``, when given) is NaN/inf: then the
+    gradients are dropped and the weights and the optimiser state stay as they are. Returns
+    whether it stepped."""
     if params is None:
         params = [p for g in optimizer.param_groups for p in g["params"]]
-    if grads_finite(params):
+    if (loss is None or bool(torch.isfinite(loss).all())) and grads_finite(params):
         optimizer.step()
         return True
     optimizer.zero_grad(set_to_none=True)

@@ -503,8 +503,9 @@ def update_critics(L: Learner, data: dict, stats, energy_scale: float) -> dict:
     q = L.qf(n_obs, data["act"])
     per_member = ((q - targets) ** 2).mean(1)
     L.q_optimizer.zero_grad(set_to_none=True)
-    per_member.sum().backward()
-    skipped = not run_harness.step_if_finite(L.q_optimizer)
+    loss = per_member.sum()
+    loss.backward()
+    skipped = not run_harness.step_if_finite(L.q_optimizer, loss=loss)
     q_vals = q.detach().mean(1)
     return {**{f"losses/{n}": per_member[i].detach() for i, n in enumerate(("qf1_loss", "qf2_loss", "qfe1_loss", "qfe2_loss"))},
             "losses/qf_r_values": q_vals[:2].mean(), "losses/qf_e_values": energy_scale * q_vals[2:].mean(),
@@ -528,7 +529,7 @@ def update_actor(L: Learner, data: dict, stats, energy_scale: float, diagnose: b
         alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
         L.a_optimizer.zero_grad()
         alpha_loss.backward()
-        skipped |= not run_harness.step_if_finite(L.a_optimizer)
+        skipped |= not run_harness.step_if_finite(L.a_optimizer, loss=alpha_loss)
     tags = {"rescaled": "rescale_frac", "cos": "cos_gr_ge"}
     return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e, "skipped": int(skipped),
             **{f"pegrad/{tags.get(k, k)}": v for k, v in st.items()}}
@@ -567,7 +568,7 @@ def main(args: Args) -> None:
                                     hint="; the paper's SimBa settings on a CPU: try `--arch mlp --total-timesteps "
                                     "100000` for a quick look" if slow else "")
 
-    def checkpoint(path: str, full: bool) -> None:
+    def checkpoint(path: str, full: bool, obs) -> None:  # the loop's state comes in as arguments
         c = {"script": SCRIPT, "args": asdict(args), **s, "env_id": args.env, "env_options": env_options(args),
              "obs_dim": obs_dim, "act_dim": act_dim, "actor": L.actor.state_dict(), "obs_rms": obs_rms.state_dict()}
         if full:
@@ -635,9 +636,9 @@ def main(args: Args) -> None:
             progress.write(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}")
             if ev["return"] > s["best_eval"]:
                 s["best_eval"] = ev["return"]
-                checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"), full=False)
+                checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"), False, obs)
         if (args.checkpoint_every and step % args.checkpoint_every == 0) or step == args.total_timesteps:
-            checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"), full=True)
+            checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"), True, obs)
 
     env.close()
     progress.close()

@@ -127,6 +127,8 @@ def test_step_if_finite_skips_a_nan_gradient_and_keeps_weights_and_adam_state():
     assert not H.step_if_finite(opt)
     assert torch.equal(p.detach(), before) and p.grad is None
     assert all(torch.equal(opt.state[p][k], v) for k, v in state.items())
+    p.grad = torch.ones(3)  # finite gradient, non-finite loss: skipped too
+    assert not H.step_if_finite(opt, loss=torch.tensor(float("inf"))) and torch.equal(p.detach(), before)
 
 
 def test_progress_prints_one_line_per_interval_when_not_a_terminal(capsys):
