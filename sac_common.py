@@ -1,9 +1,10 @@
 """What the three SAC scripts share that is not their algorithm (CleanRL keeps the like in
 ``cleanrl_utils`` and in Gymnasium's wrappers): the running observation normaliser, the
-deterministic evaluation (with the energy critic's bias against the Monte-Carlo energy), the
-checkpoint -> policy loader, and what Adam does with a gradient (the applied-step diagnostics
-of issue 10). The networks, the buffer, the projection, the update steps and the loop stay in
-each script.
+checkpoint -> policy loader, the deterministic evaluation (with the energy critic's bias
+against the Monte-Carlo energy), what Adam does with a gradient (its next step, and its diagonal
+preconditioner, the metric of ``--projection adam``), writing a flat gradient into the
+parameters, and the log-interval scalars. The networks, the buffer, the projection, the update
+steps and the loop stay in each script.
 """
 
 from __future__ import annotations
@@ -163,3 +164,40 @@ def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, eps: float = 1e
         "norm_ge_entropy": nh, "norm_ge_critic": nc, "cos_ge_parts": d(h, c) / (nh * nc).clamp_min(eps),
     }
     return {k: v.float() for k, v in out.items()}
+
+
+def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tensor:
+    """Diagonal ``P = 1 / (sqrt(v_hat) + eps)`` of Adam's next step, with ``v`` as a step on g_R alone leaves it.
+
+    Adam applies ``-lr m_hat / (sqrt(v_hat) + eps)``: the new gradient's own share of the step
+    is ``-lr (1 - beta1) / (1 - beta1^t) * P g``. Taking ``v`` after g_R (not after the final
+    update, which depends on P) leaves only the ``(1 - beta2)`` share of ``g_E_perp`` in ``v``
+    out of the metric, a second-order effect once ``v`` has history.
+    """
+    g = opt.param_groups[0]
+    beta2, eps = g["betas"][1], g["eps"]
+    _, v, step = adam_moments(opt, params)
+    v_hat = (beta2 * v + (1 - beta2) * g_r * g_r) / (1 - beta2 ** (step + 1))
+    return 1.0 / (v_hat.sqrt() + eps)
+
+
+def assign_flat_grad(params, flat: torch.Tensor) -> None:
+    i = 0
+    for p in params:
+        n = p.numel()
+        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
+        i += n
+
+
+def log_scalars(writer, step: int, logs: dict, diag: dict, L, s: dict, sps: int) -> None:
+    """The log-interval scalars: the latest losses, the projection's diagnostics averaged since the
+    last interval, alpha, the energy scale, the fault counters and SPS."""
+    for k, v in logs.items():
+        writer.add_scalar(k, float(v), step)
+    for k, vs in diag.items():
+        writer.add_scalar(k, float(torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in vs]).mean()), step)
+    diag.clear()
+    for tag, v in (("losses/alpha", L.alpha()), ("losses/energy_scale", s["energy_scale"]),
+                   ("losses/skipped_updates", s["skipped_updates"]), ("charts/physics_resets", s["physics_resets"]),
+                   ("charts/SPS", sps)):
+        writer.add_scalar(tag, v, step)

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
-from sac_common import ObsNormalizer, normalize
+from sac_common import ObsNormalizer, assign_flat_grad, log_scalars, normalize
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
@@ -325,14 +325,6 @@ def actor_gradient(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha: float,
     return torch.cat([g.reshape(-1) for g in grads]), loss.detach(), loss_r, loss_e, logp.detach()
 
 
-def assign_flat_grad(params, flat: torch.Tensor) -> None:
-    i = 0
-    for p in params:
-        n = p.numel()
-        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
-        i += n
-
-
 # ----------------------------------------------------------------------------- training
 class Learner:
     """The networks, optimisers and entropy coefficient (what the update steps change)."""
@@ -362,8 +354,7 @@ class Learner:
     def load_state_dict(self, c: dict) -> None:
         for k in self.PARTS:
             getattr(self, k).load_state_dict(c[k])
-        with torch.no_grad():
-            self.log_alpha.copy_(c["log_alpha"])
+        self.log_alpha.data.copy_(c["log_alpha"])
 
 
 def update_critics(L: Learner, data: dict, stats, energy_scale: float) -> dict:
@@ -510,20 +501,6 @@ def main(args: Args) -> None:
     writer.close()
     run_harness.mark_done(args.run_dir, args.total_timesteps)
     print(f"done: {args.run_dir}")
-
-
-def log_scalars(writer, step: int, logs: dict, diag: dict, L: Learner, s: dict, sps: int) -> None:
-    """The log-interval scalars: the latest losses, the projection's diagnostics averaged since the
-    last interval, alpha, the energy scale, the fault counters and SPS."""
-    for k, v in logs.items():
-        writer.add_scalar(k, float(v), step)
-    for k, vs in diag.items():
-        writer.add_scalar(k, float(torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in vs]).mean()), step)
-    diag.clear()
-    for tag, v in (("losses/alpha", L.alpha()), ("losses/energy_scale", s["energy_scale"]),
-                   ("losses/skipped_updates", s["skipped_updates"]), ("charts/physics_resets", s["physics_resets"]),
-                   ("charts/SPS", sps)):
-        writer.add_scalar(tag, v, step)
 
 
 if __name__ == "__main__":

@@ -54,7 +54,8 @@ import torch.nn.functional as F
 import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
-from sac_common import ObsNormalizer, adam_moments, adam_step, normalize, step_diagnostics  # noqa: F401
+from sac_common import (ObsNormalizer, adam_moments, adam_precond, adam_step, assign_flat_grad,  # noqa: F401
+                        log_scalars, normalize, step_diagnostics)
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
@@ -200,21 +201,6 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
         "rescaled": (n_p > n_r).double(),
     }
     return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
-
-
-def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tensor:
-    """Diagonal ``P = 1 / (sqrt(v_hat) + eps)`` of Adam's next step, with ``v`` as a step on g_R alone leaves it.
-
-    Adam applies ``-lr m_hat / (sqrt(v_hat) + eps)``: the new gradient's own share of the step
-    is ``-lr (1 - beta1) / (1 - beta1^t) * P g``. Taking ``v`` after g_R (not after the final
-    update, which depends on P) leaves only the ``(1 - beta2)`` share of ``g_E_perp`` in ``v``
-    out of the metric, a second-order effect once ``v`` has history.
-    """
-    g = opt.param_groups[0]
-    beta2, eps = g["betas"][1], g["eps"]
-    _, v, step = adam_moments(opt, params)
-    v_hat = (beta2 * v + (1 - beta2) * g_r * g_r) / (1 - beta2 ** (step + 1))
-    return 1.0 / (v_hat.sqrt() + eps)
 
 
 # ----------------------------------------------------------------------------- networks
@@ -448,14 +434,6 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
     return g_r, g_e, loss_r, loss_e, logp.detach()
 
 
-def assign_flat_grad(params, flat: torch.Tensor) -> None:
-    i = 0
-    for p in params:
-        n = p.numel()
-        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
-        i += n
-
-
 # ----------------------------------------------------------------------------- training
 class Learner:
     """The networks, optimisers and entropy coefficient (what the update steps change)."""
@@ -485,8 +463,7 @@ class Learner:
     def load_state_dict(self, c: dict) -> None:
         for k in self.PARTS:
             getattr(self, k).load_state_dict(c[k])
-        with torch.no_grad():
-            self.log_alpha.copy_(c["log_alpha"])
+        self.log_alpha.data.copy_(c["log_alpha"])
 
 
 def update_critics(L: Learner, data: dict, stats, energy_scale: float) -> dict:
@@ -645,20 +622,6 @@ def main(args: Args) -> None:
     writer.close()
     run_harness.mark_done(args.run_dir, args.total_timesteps)
     print(f"done: {args.run_dir}")
-
-
-def log_scalars(writer, step: int, logs: dict, diag: dict, L: Learner, s: dict, sps: int) -> None:
-    """The log-interval scalars: the latest losses, the projection's diagnostics averaged since the
-    last interval, alpha, the energy scale, the fault counters and SPS."""
-    for k, v in logs.items():
-        writer.add_scalar(k, float(v), step)
-    for k, vs in diag.items():
-        writer.add_scalar(k, float(torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in vs]).mean()), step)
-    diag.clear()
-    for tag, v in (("losses/alpha", L.alpha()), ("losses/energy_scale", s["energy_scale"]),
-                   ("losses/skipped_updates", s["skipped_updates"]), ("charts/physics_resets", s["physics_resets"]),
-                   ("charts/SPS", sps)):
-        writer.add_scalar(tag, v, step)
 
 
 if __name__ == "__main__":
