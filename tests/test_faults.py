@@ -188,16 +188,10 @@ def test_sigkill_at_random_points_then_resume_is_bit_equal(tmp_path, script):
 
 
 # ------------------------------------------------------------------------------ SAC: NaN gradient, physics resets
+from tests.test_sac import scalars  # noqa: E402
 SAC_TINY = dict(env="cartpole-balance", arch="mlp", hidden_dim=32, batch_size=32, total_timesteps=700,
                 learning_starts=400, eval_every=0, eval_episodes=1, log_every=50, print_every=10_000,
                 checkpoint_every=0, cuda=False)
-
-
-def _scalars(run_dir):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    ea = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    ea.Reload()
-    return {t: [(e.step, e.value) for e in ea.Scalars(t)] for t in ea.Tags()["scalars"]}
 
 
 @pytest.mark.parametrize("name", ["sac_pegrad", "sac_pcgrad"])
@@ -219,7 +213,7 @@ def test_sac_injected_nan_gradient_skips_the_step_and_the_run_goes_on(tmp_path, 
     ck = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
     assert calls["n"] > 5 and all(torch.isfinite(v).all() for v in ck["actor"].values())
     assert ck["skipped_updates"] == 1
-    s = _scalars(tmp_path)
+    s = scalars(tmp_path)
     assert s["losses/skipped_updates"][-1][1] == 1.0 and (tmp_path / "DONE").exists()
 
 
@@ -240,6 +234,6 @@ def test_sac_counts_physics_resets_and_goes_on(tmp_path, monkeypatch):
 
     monkeypatch.setattr(sac_pegrad, "make_env", with_a_nan_action)
     sac_pegrad.main(sac_pegrad.Args(**SAC_TINY, run_dir=str(tmp_path)))
-    s = _scalars(tmp_path)
+    s = scalars(tmp_path)
     assert s["charts/physics_resets"][-1][1] == 2.0 and (tmp_path / "DONE").exists()
     assert torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)["physics_resets"] == 2
