@@ -83,7 +83,7 @@ class Args:
     """simulator threads (mujoco.rollout; default min(cpu count, num_envs))"""
     # ---- environment ------------------------------------------------------------------------
     energy: Literal[ENERGY_MODES] = "abs_torque"
-    """energy objective: abs_torque (sum |tau|, the paper's) or mech_power (sum |tau * qd|)"""
+    """energy objective: abs_torque (sum |tau|, the paper's; = abs_actuator_force on the Go2, gear 1) or mech_power (sum |tau * qd|)"""
     domain_randomization: bool = True
     """friction / mass / push randomisation in the training simulator"""
     obs_noise: bool = True

@@ -67,7 +67,7 @@ class Args:
     env: str = "dog-run"
     """env id of `envs.make_env` (dm_control `domain-task`, `h1-*`, ...)"""
     energy: Literal[ENERGY_MODES] = "abs_torque"
-    """energy per step: `abs_torque` (sum |actuator force|, the paper's) or `mech_power` (sum |force * velocity|)"""
+    """energy per step: `abs_torque` (sum |gear * actuator force|, the joint torque; the paper's), `abs_actuator_force` or `mech_power`"""
     small_control: bool = False
     """H1 tasks only: keep HumanoidBench's own `small_control` factor in the reward (the paper's Base)"""
     energy_weight: float = 1.0
