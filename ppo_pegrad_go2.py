@@ -55,20 +55,10 @@ METHODS = get_args(Method)
 
 
 @dataclass
-class Args:
+class Args(run_harness.RunArgs):  # + seed, cuda, track (W&B), run_dir, resume, ...: run_harness.RunArgs
     # ---- experiment -------------------------------------------------------------------------
     exp_name: str = SCRIPT
     """name of this experiment (part of the default run dir)"""
-    seed: int = 1
-    """seed of the experiment (torch, numpy, the simulator, the demonstration sampler)"""
-    torch_deterministic: bool = True
-    """set `torch.backends.cudnn.deterministic` (CleanRL; CPU runs are deterministic anyway)"""
-    cuda: bool = True
-    """use CUDA for the networks when it is available (the simulator runs on the CPU)"""
-    run_dir: Optional[str] = None
-    """run directory (default runs/{env}__{exp_name}__{seed}__{int(time)})"""
-    resume: Optional[str] = None
-    """a run directory: continue it from its checkpoints/last.pt with its stored arguments and budget (run_harness.MAY_CHANGE_ON_RESUME: what may change)"""
     checkpoint_every: int = 5_000_000
     """write checkpoints/last.pt every this many env steps (and always at the end)"""
     eval_every: int = 20_000_000

@@ -43,6 +43,31 @@ _CLI_GIVEN: dict[int, set] = {}     # id(args) -> fields given on the command li
 _LOADED: dict[str, dict] = {}       # checkpoint read by parse_cli, handed on to resume_args
 
 
+@dataclasses.dataclass
+class RunArgs:
+    """The flags every training script shares (its ``Args`` inherits them): how a run is named,
+    seeded, placed, resumed and tracked. A script overrides ``exp_name``'s default."""
+
+    exp_name: str = "run"
+    """the name of this experiment (part of the run directory name)"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch and the environments)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda is used when available"""
+    track: bool = False
+    """if toggled, the run is also tracked with Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "pegrad"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of the wandb project"""
+    run_dir: str | None = None
+    """run directory (default `runs/{env}__{exp_name}__{seed}__{time}`)"""
+    resume: str | None = None
+    """a run directory (or checkpoint) to continue, with its stored arguments and budget (docs/runs.md)"""
+
+
 def fail(msg: str):
     """A one-line error for bad input (no traceback)."""
     raise SystemExit(f"error: {msg}")

@@ -14,6 +14,8 @@ import dataclasses
 import numpy as np
 import torch
 
+import run_harness
+
 
 class ObsNormalizer:
     """Running mean/variance (parallel Welford, count starts at 1e-4); ``(x - mean) / sqrt(var + 1e-8)``."""
@@ -201,3 +203,75 @@ def log_scalars(writer, step: int, logs: dict, diag: dict, L, s: dict, sps: int)
                    ("losses/skipped_updates", s["skipped_updates"]), ("charts/physics_resets", s["physics_resets"]),
                    ("charts/SPS", sps)):
         writer.add_scalar(tag, v, step)
+
+
+def validate(args, non_negative=(), finite_non_negative=()) -> None:
+    """One-line errors for bad values of a SAC script's Args (tyro already checked the types and
+    the choices); each script adds its own flags' names."""
+    import envs
+
+    if args.env not in envs.list_envs():
+        try:
+            envs.make_env(args.env)
+        except envs.EnvError as e:
+            run_harness.fail(str(e))
+    run_harness.check_ranges(
+        args, at_least_1=("total_timesteps", "buffer_size", "batch_size", "hidden_dim", "policy_frequency",
+                          "eval_episodes", "log_every", "print_every"), unit_interval=("gamma",),
+        non_negative=("learning_starts", "eval_every", "checkpoint_every", "actor_blocks", "critic_blocks",
+                      "alpha", *non_negative), positive=("tau", "energy_weight"),
+        finite_non_negative=finite_non_negative)
+    if args.tau > 1 or not np.isfinite(args.energy_weight):
+        run_harness.fail("need --tau <= 1 and a finite --energy-weight")
+    if args.autotune and args.alpha <= 0:
+        run_harness.fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
+    if args.small_control and not args.env.startswith("h1-"):
+        run_harness.fail("--small-control applies to the h1-* tasks only")
+
+
+def env_options(args) -> dict:
+    return {"small_control": True} if args.small_control else {}
+
+
+def make_env(args, seed: int):
+    import envs
+
+    weights = None if args.energy_weight == 1.0 else args.energy_weight
+    return envs.make_env(args.env, seed=seed, energy=args.energy, energy_weights=weights, **env_options(args))
+
+
+def make_progress(args, start: int, device):
+    """The run's progress bar / status lines; on a CPU with the paper's SimBa settings the
+    duration estimate points to ``--arch mlp``."""
+    slow = torch.device(device).type == "cpu" and args.arch == "simba" and args.total_timesteps >= 1_000_000
+    return run_harness.Progress(args.total_timesteps, start, args.print_every, estimate_after=15.0,
+                                phase=f"random warm-up to step {args.learning_starts:,}",
+                                hint="; the paper's SimBa settings on a CPU: try `--arch mlp --total-timesteps "
+                                "100000` for a quick look" if slow else "")
+
+
+def save_checkpoint(path: str, full: bool, script: str, args, s: dict, L, obs_rms, rb, rng, env, obs) -> None:
+    """``best.pt`` (``full=False``: the policy) or ``last.pt`` (everything an exact resume needs)."""
+    import envs
+
+    c = {"script": script, "args": dataclasses.asdict(args), **s, "env_id": args.env, "env_options": env_options(args),
+         "obs_dim": obs_rms.mean.size, "act_dim": env.action_space.shape[0], "actor": L.actor.state_dict(),
+         "obs_rms": obs_rms.state_dict()}
+    if full:
+        c.update(L.state_dict(), resumable=True, buffer=rb.state_dict() if args.checkpoint_buffer else None,
+                 rng=run_harness.rng_state(L.device, warmup=rng), env_state=envs.env_state(env), obs=obs)
+    run_harness.save_atomic(c, path)
+
+
+def restore(ckpt: dict, L, obs_rms, rb, rng, env, s: dict):
+    """Put a fresh run's pieces into the state of ``ckpt`` (a full ``last.pt``); returns (env, obs, s)."""
+    import envs
+
+    L.load_state_dict(ckpt)
+    obs_rms.load_state_dict(ckpt["obs_rms"])
+    if ckpt.get("buffer") is None:
+        print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
+    else:
+        rb.load_state_dict(ckpt["buffer"])
+    run_harness.set_rng_state(ckpt["rng"], L.device, warmup=rng)
+    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], {k: ckpt[k] for k in s}

@@ -25,25 +25,19 @@ measurements behind the defaults; ``--energy-loss paper --energy-units raw
     python sac_pegrad.py --env h1-walk --hidden-dim 512
     python sac_pegrad.py --env cartpole-balance --arch mlp --total-timesteps 20000
 
-Design decisions (documented, the paper is silent on them):
-* Energy critic twin: the actor and the target use the pessimistic MAX of the
-  two energy critics (a cost wants the mirror of clipped double-Q).
-* Energy target: ``e/s + gamma (1 - terminated) max Q_e'(s', a')`` with no
-  entropy term; the entropy bonus lives in the task critic (soft Q_r) and in
-  both actor losses, as in the paper's L_R and L_E. ``s`` is a constant energy
-  scale, the mean per-step energy of the warm-up data, so the energy critic
-  regresses O(1/(1-gamma)) targets; Q_e = s * Q_net, so every loss is in the
-  env's energy units (the projection's direction does not depend on s).
-* Bootstrapping goes through truncation (time limit), not termination.
-* Actor updates follow CleanRL/LeanRL: every ``policy_frequency`` steps,
-  ``policy_frequency`` actor updates (delayed, same count as critic updates).
+Design decisions the paper is silent on (docs/sac.md gives the reasons): the pessimistic MAX
+of the energy twin, in the actor and the target; an energy target ``e/s + gamma (1 -
+terminated) max Q_e'(s', a')`` without entropy term (the bonus lives in the soft Q_r and in
+both actor losses), ``s`` the warm-up mean energy per step and Q_e = s * Q_net (every loss in
+the env's energy units); bootstrapping through truncation, not termination; CleanRL/LeanRL's
+delayed actor updates (``policy_frequency`` of them every ``policy_frequency`` steps).
 """
 
 from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -55,27 +49,15 @@ import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
 from sac_common import (ObsNormalizer, adam_moments, adam_precond, adam_step, assign_flat_grad,  # noqa: F401
-                        log_scalars, normalize, step_diagnostics)
+                        env_options, log_scalars, make_env, normalize, step_diagnostics)
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
 
 @dataclass
-class Args:
+class Args(run_harness.RunArgs):  # + seed, cuda, track (W&B), run_dir, resume, ...: run_harness.RunArgs
     exp_name: str = SCRIPT
     """the name of this experiment (part of the run directory name)"""
-    seed: int = 1
-    """seed of the experiment (python, numpy, torch and the environments)"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda is used when available"""
-    track: bool = False
-    """if toggled, the run is also tracked with Weights and Biases (needs `pip install wandb`)"""
-    wandb_project_name: str = "pegrad"
-    """the wandb project name"""
-    wandb_entity: str | None = None
-    """the entity (team) of the wandb project"""
 
     # environment
     env: str = "dog-run"
@@ -146,10 +128,6 @@ class Args:
     """write `checkpoints/last.pt` (full training state) every this many env steps (0: only at the end)"""
     checkpoint_buffer: bool = True
     """store the replay buffer in `last.pt` (needed for an exact resume)"""
-    run_dir: str | None = None
-    """run directory (default `runs/{env}__{exp_name}__{seed}__{time}`)"""
-    resume: str | None = None
-    """run directory to resume from its `checkpoints/last.pt`, with its stored arguments and budget (docs/runs.md)"""
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -348,39 +326,6 @@ class ReplayBuffer:
 
 
 # ----------------------------------------------------------------------------- helpers
-def validate(args: Args) -> None:
-    """One-line errors for bad values (tyro already checked the types and the choices)."""
-    import envs
-
-    if args.env not in envs.list_envs():
-        try:
-            envs.make_env(args.env)
-        except envs.EnvError as e:
-            run_harness.fail(str(e))
-    run_harness.check_ranges(
-        args, at_least_1=("total_timesteps", "buffer_size", "batch_size", "hidden_dim", "policy_frequency",
-                          "eval_episodes", "log_every", "print_every"), unit_interval=("gamma",),
-        non_negative=("learning_starts", "eval_every", "checkpoint_every", "actor_blocks", "critic_blocks",
-                      "alpha", "diag_every"), positive=("tau", "energy_weight"))
-    if args.tau > 1 or not np.isfinite(args.energy_weight):
-        run_harness.fail("need --tau <= 1 and a finite --energy-weight")
-    if args.autotune and args.alpha <= 0:
-        run_harness.fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
-    if args.small_control and not args.env.startswith("h1-"):
-        run_harness.fail("--small-control applies to the h1-* tasks only")
-
-
-def env_options(args: Args) -> dict:
-    return {"small_control": True} if args.small_control else {}
-
-
-def make_env(args: Args, seed: int):
-    import envs
-
-    weights = None if args.energy_weight == 1.0 else args.energy_weight
-    return envs.make_env(args.env, seed=seed, energy=args.energy, energy_weights=weights, **env_options(args))
-
-
 def load_policy(ckpt: dict, device="cpu"):
     """Deterministic policy ``obs (N, obs_dim) -> action (N, act_dim)`` from a checkpoint dict."""
     return sac_common.load_policy(ckpt, Args, Actor, device)
@@ -441,7 +386,7 @@ class Learner:
     PARTS = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "a_optimizer")
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device):
-        self.args = args
+        self.args, self.device = args, device
         self.actor = Actor(obs_dim, act_dim, args).to(device)
         self.qf = Critics(obs_dim, act_dim, args).to(device)
         self.qf_target = Critics(obs_dim, act_dim, args).to(device)
@@ -513,10 +458,8 @@ def update_actor(L: Learner, data: dict, stats, energy_scale: float, diagnose: b
 
 
 def main(args: Args) -> None:
-    import envs
-
     args, ckpt = run_harness.resume_args(args, SCRIPT)
-    validate(args)
+    sac_common.validate(args, ("diag_every",))
     run_harness.seed_everything(args.seed, args.torch_deterministic)
     device = run_harness.pick_device(args.cuda)
     env = make_env(args, seed=args.seed)
@@ -528,30 +471,13 @@ def main(args: Args) -> None:
     s = {"global_step": 0, "energy_scale": None, "best_eval": -np.inf, "skipped_updates": 0, "physics_resets": 0}
     obs, _ = env.reset(seed=args.seed)
     if ckpt is not None:
-        L.load_state_dict(ckpt)
-        obs_rms.load_state_dict(ckpt["obs_rms"])
-        if ckpt.get("buffer") is None:
-            print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
-        else:
-            rb.load_state_dict(ckpt["buffer"])
-        run_harness.set_rng_state(ckpt["rng"], device, warmup=rng)
-        env, obs = envs.restore_env(env, ckpt["env_state"]), ckpt["obs"]
-        s = {k: ckpt[k] for k in s}
+        env, obs, s = sac_common.restore(ckpt, L, obs_rms, rb, rng, env, s)
     writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
                                   s["global_step"], ckpt is not None, device)
-    slow = device.type == "cpu" and args.arch == "simba" and args.total_timesteps >= 1_000_000
-    progress = run_harness.Progress(args.total_timesteps, s["global_step"], args.print_every, estimate_after=15.0,
-                                    phase=f"random warm-up to step {args.learning_starts:,}",
-                                    hint="; the paper's SimBa settings on a CPU: try `--arch mlp --total-timesteps "
-                                    "100000` for a quick look" if slow else "")
+    progress = sac_common.make_progress(args, s["global_step"], device)
 
     def checkpoint(path: str, full: bool, obs) -> None:  # the loop's state comes in as arguments
-        c = {"script": SCRIPT, "args": asdict(args), **s, "env_id": args.env, "env_options": env_options(args),
-             "obs_dim": obs_dim, "act_dim": act_dim, "actor": L.actor.state_dict(), "obs_rms": obs_rms.state_dict()}
-        if full:
-            c.update(L.state_dict(), resumable=True, buffer=rb.state_dict() if args.checkpoint_buffer else None,
-                     rng=run_harness.rng_state(device, warmup=rng), env_state=envs.env_state(env), obs=obs)
-        run_harness.save_atomic(c, path)
+        sac_common.save_checkpoint(path, full, SCRIPT, args, s, L, obs_rms, rb, rng, env, obs)
 
     start_time, logs, diag = time.time(), {}, {}
     if s["global_step"] >= args.learning_starts:
