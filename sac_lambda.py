@@ -221,15 +221,15 @@ class Actor(nn.Module):
 class ReplayBuffer:
     """Uniform replay of raw observations (normalised at update time with current statistics)."""
 
+    KEYS = ("obs", "next_obs", "act", "rew", "energy", "term")
+
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
         self.capacity, self.device, self.pos, self.size = capacity, device, 0, 0
         f = dict(dtype=torch.float32, device=device)
         self.obs = torch.empty(capacity, obs_dim, **f)
         self.next_obs = torch.empty(capacity, obs_dim, **f)
         self.act = torch.empty(capacity, act_dim, **f)
-        self.rew = torch.empty(capacity, **f)
-        self.energy = torch.empty(capacity, **f)
-        self.term = torch.empty(capacity, **f)
+        self.rew, self.energy, self.term = (torch.empty(capacity, **f) for _ in range(3))
 
     def add(self, obs, next_obs, act, rew, energy, term):
         i = self.pos
@@ -242,21 +242,17 @@ class ReplayBuffer:
 
     def sample(self, n: int) -> dict:
         idx = torch.randint(0, self.size, (n,), device=self.device)
-        return {k: getattr(self, k)[idx] for k in ("obs", "next_obs", "act", "rew", "energy", "term")}
+        return {k: getattr(self, k)[idx] for k in self.KEYS}
 
     def state_dict(self):
-        n = self.size
-        keys = ("obs", "next_obs", "act", "rew", "energy", "term")
-        return {"pos": self.pos, "size": n, **{k: getattr(self, k)[:n].cpu().clone() for k in keys}}
+        return {"pos": self.pos, "size": self.size, **{k: getattr(self, k)[:self.size].cpu().clone() for k in self.KEYS}}
 
     def load_state_dict(self, d):
-        n = d["size"]
-        for k in ("obs", "next_obs", "act", "rew", "energy", "term"):
-            getattr(self, k)[:n] = d[k].to(self.device)
-        self.pos, self.size = d["pos"], n
+        for k in self.KEYS:
+            getattr(self, k)[:d["size"]] = d[k].to(self.device)
+        self.pos, self.size = d["pos"], d["size"]
 
 
-# ----------------------------------------------------------------------------- helpers
 def load_policy(ckpt: dict, device="cpu"):
     """Deterministic policy ``obs (N, obs_dim) -> action (N, act_dim)`` from a checkpoint dict."""
     return sac_common.load_policy(ckpt, Args, Actor, device)
