@@ -46,6 +46,7 @@ import torch.nn.functional as F
 
 import run_harness
 from envs.energy import ENERGY_MODES
+from envs.go2_protocols import ProtocolConfig, ProtocolFlags, run_protocols
 
 SCRIPT = "ppo_pegrad_go2"
 ENV_ID = "go2-saw"
@@ -55,7 +56,7 @@ METHODS = get_args(Method)
 
 
 @dataclass
-class Args(run_harness.RunArgs):  # + seed, cuda, track (W&B), run_dir, resume, ...: run_harness.RunArgs
+class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir, resume, the protocols' flags
     # ---- experiment -------------------------------------------------------------------------
     exp_name: str = SCRIPT
     """name of this experiment (part of the default run dir)"""
@@ -147,19 +148,6 @@ class Args(run_harness.RunArgs):  # + seed, cuda, track (W&B), run_dir, resume, 
     """weight of the gradient penalty E||d logit / d x||^2 on demonstration samples"""
     disc_batch_size: int = 2048
     """policy transitions (and as many demonstration pairs) per discriminator step; one step per PPO minibatch"""
-    # ---- evaluation protocols (Section 4.2) ---------------------------------------------------
-    stand_burnin_s: float = 2.0
-    """standing: seconds of zero command before the measurement"""
-    stand_seconds: float = 20.0
-    """standing: measured seconds at zero command"""
-    walk_speed: float = 0.5
-    """walking: forward command (m/s)"""
-    walk_distance: float = 3.66
-    """walking: distance to cover (m, 12 ft)"""
-    walk_startup_s: float = 1.0
-    """walking: start-up seconds after the command switches on, not measured"""
-    walk_slowdown_s: float = 1.0
-    """walking: slow-down seconds at zero command after the distance, not measured"""
 
 
 
@@ -168,13 +156,11 @@ class Args(run_harness.RunArgs):  # + seed, cuda, track (W&B), run_dir, resume, 
 def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):
     """Generalised advantage estimation with truncation handled by bootstrapping.
 
-    rewards, values, next_values: (T, N) or (T, N, K) (K objectives at once).
-    ``next_values[t]`` is V(s_{t+1}) of the SAME episode: the critic on ``info["final_obs"]``
-    where the episode ended at t (truncation), else on the next observation.
-    terminated, truncated: (T, N) bool.
-    A termination cuts the bootstrap (the value of a terminal state is 0); a truncation keeps
-    it; either stops the recursion (the next step belongs to a new episode).
-    Returns (advantages, returns = advantages + values).
+    rewards, values, next_values: (T, N) or (T, N, K) (K objectives at once); terminated,
+    truncated: (T, N) bool. ``next_values[t]`` is V(s_{t+1}) of the SAME episode: the critic on
+    ``info["final_obs"]`` where the episode ended at t, else on the next observation. A
+    termination cuts the bootstrap (a terminal state's value is 0); a truncation keeps it; either
+    stops the recursion (the next step belongs to a new episode). Returns (advantages, returns).
     """
     term = terminated.to(rewards.dtype)
     done = (terminated | truncated).to(rewards.dtype)
@@ -286,10 +272,11 @@ def mlp(inp: int, hidden, out: int, out_gain: float = 1.0) -> nn.Sequential:
 
 
 class RunningMeanStd(nn.Module):
-    """Running mean/variance (parallel Welford; count starts at 1e-4), as buffers."""
+    """Running mean/variance (parallel Welford; count starts at 1e-4), as buffers; identity when disabled."""
 
-    def __init__(self, dim: int, clip: float = 10.0):
+    def __init__(self, dim: int, clip: float = 10.0, enabled: bool = True):
         super().__init__()
+        self.enabled = enabled
         self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
         self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
         self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
@@ -297,6 +284,8 @@ class RunningMeanStd(nn.Module):
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
+        if not self.enabled:
+            return
         x = x.to(torch.float64).reshape(-1, self.mean.shape[0])
         b_mean, b_var, b = x.mean(0), x.var(0, unbiased=False), x.shape[0]
         delta, tot = b_mean - self.mean, self.count + b
@@ -306,6 +295,8 @@ class RunningMeanStd(nn.Module):
         self.count.copy_(tot)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x
         y = (x - self.mean.to(x.dtype)) / torch.sqrt(self.var.to(x.dtype) + 1e-8)
         return y.clamp(-self.clip, self.clip)
 
@@ -428,7 +419,7 @@ def parse_args(argv=None) -> Args:
     return run_harness.parse_cli(Args, argv, validate)
 
 
-# ---------- The deployable policy and the evaluation protocols
+# ---------- The deployable policy (the evaluation protocols: envs/go2_protocols.py)
 
 def env_options(args: Args) -> dict:
     """Extra ``envs.make_env("go2-saw", energy=args.energy, **options)`` kwargs of the training env
@@ -450,24 +441,11 @@ def load_policy(ckpt: dict, device="cpu"):
     return numpy_policy(pol, ckpt["obs_dim"], device)
 
 
-def evaluate(policy, args: Args, seed: int) -> dict:
-    """The standing, walking and return protocols (``envs.go2_protocols``; randomisation and
-    noise off) with the deterministic policy; flat metrics."""
-    from envs.go2_protocols import ProtocolConfig, run_protocols
-    cfg = ProtocolConfig(robots=args.eval_episodes, energy=args.energy, stand_burnin_s=args.stand_burnin_s,
-                         stand_seconds=args.stand_seconds, walk_speed=args.walk_speed,
-                         walk_distance=args.walk_distance, walk_startup_s=args.walk_startup_s,
-                         walk_slowdown_s=args.walk_slowdown_s)
-    return run_protocols(policy, cfg, seed)
-
-
 # ---------- Training: learner, rollout, update steps, the loop
 
 def torque_term(info, venv) -> np.ndarray:
-    """-||tau||^2 (times the env's dt reward scaling) at weight 1: the env reports the torque
-    term at its own weight (``reward_weights["torque"]``, the paper's -0.0002)."""
-    w = abs(float(venv.reward_weights["torque"]))
-    return np.asarray(info["reward_terms"]["torque"], dtype=np.float64) / w
+    """-dt ||tau||^2 at weight 1 (the env reports the torque term at the paper's -0.0002)."""
+    return -float(venv.reward_dt_scale) * np.asarray(info["torque_sq"], dtype=np.float64)
 
 
 class Learner:
@@ -481,15 +459,11 @@ class Learner:
         self.actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_noise_std).to(device)
         self.critics = Critics(obs_dim, args.critic_hidden, k, args.separate_critics).to(device)
         self.disc = Discriminator(frames.shape[1], args.disc_hidden, amp_mean, amp_std).to(device)
-        self.obs_rms = RunningMeanStd(obs_dim).to(device)
+        self.obs_rms = RunningMeanStd(obs_dim, enabled=args.norm_obs).to(device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate, eps=1e-5)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=args.learning_rate, eps=1e-5)
         self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=args.disc_learning_rate, eps=1e-5)
         self.actor_params = list(self.actor.parameters())
-        self.norm_obs = args.norm_obs
-
-    def normalize(self, raw: torch.Tensor) -> torch.Tensor:
-        return self.obs_rms(raw) if self.norm_obs else raw
 
     @property
     def lr(self) -> float:
@@ -524,9 +498,8 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
     dev, eps = buf.obs.device, {"r": [], "l": [], "e": [], "physics_resets": 0}
     for t in range(args.num_steps):
         raw = torch.as_tensor(obs, dtype=torch.float32, device=dev)
-        if args.norm_obs:
-            L.obs_rms.update(raw)
-        o = L.normalize(raw)
+        L.obs_rms.update(raw)
+        o = L.obs_rms(raw)
         with torch.no_grad():
             d = L.actor.dist(o)
             a = d.sample()
@@ -545,7 +518,7 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
         if done.any():  # truncation bootstraps from the old episode's last observation
             fo = torch.as_tensor(info["final_obs"][done], dtype=torch.float32, device=dev)
             with torch.no_grad():
-                buf.final_val[t, torch.as_tensor(done, device=dev)] = L.critics(L.normalize(fo))
+                buf.final_val[t, torch.as_tensor(done, device=dev)] = L.critics(L.obs_rms(fo))
         msk = np.asarray(info["_episode"])
         for k in ("r", "l", "e"):
             eps[k] += list(np.asarray(info["episode"][k])[msk])
@@ -554,16 +527,14 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
         progress.update(global_step, **({"return": float(np.mean(eps["r"])), "energy": float(
             np.sum(eps["e"]) / max(np.sum(eps["l"]), 1))} if eps["r"] else {}))
     with torch.no_grad():
-        last_v = L.critics(L.normalize(torch.as_tensor(obs, dtype=torch.float32, device=dev)))
+        last_v = L.critics(L.obs_rms(torch.as_tensor(obs, dtype=torch.float32, device=dev)))
     return obs, amp_prev, last_v, eps
 
 
 def flat_grads(losses, params) -> list[torch.Tensor]:
-    out = []
-    for k, lk in enumerate(losses):
-        gk = torch.autograd.grad(lk, params, retain_graph=k < len(losses) - 1, allow_unused=True)
-        out.append(torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1) for g, p in zip(gk, params)]))
-    return out
+    """The flat gradient of each loss over ``params`` (zeros where a loss does not reach one)."""
+    gs = [torch.autograd.grad(lk, params, retain_graph=k < len(losses) - 1, allow_unused=True) for k, lk in enumerate(losses)]
+    return [torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1) for g, p in zip(gk, params)]) for gk in gs]
 
 
 def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> dict:
@@ -599,13 +570,11 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
                         "pegrad/norm_ge_perp": st["norm_ge_perp"], "pegrad/rescale_frac": st["rescaled"]})
         else:
             update, _, dg = chain_project(torch.stack(flat))
-            out["pegrad/norm_gr"] = dg["norms"][0]
-            for k in range(1, K):
+            for k in range(1, K):  # per lower objective; the pegrad/*_ge ones are the lowest's (energy)
                 out.update({f"pegrad/cos_{objs[0]}_{objs[k]}": dg["cos_to_top"][k], f"pegrad/norm_{objs[k]}": dg["norms"][k],
-                            f"pegrad/norm_{objs[k]}_perp": dg["perp_norms"][k],
-                            f"pegrad/rescale_frac_{objs[k]}": dg["rescaled"][k]})
-            out.update({"pegrad/cos_gr_ge": dg["cos_to_top"][K - 1], "pegrad/norm_ge": dg["norms"][K - 1],
-                        "pegrad/norm_ge_perp": dg["perp_norms"][K - 1], "pegrad/rescale_frac": dg["rescaled"][K - 1]})
+                            f"pegrad/norm_{objs[k]}_perp": dg["perp_norms"][k], f"pegrad/rescale_frac_{objs[k]}": dg["rescaled"][k]})
+            out.update({"pegrad/norm_gr": dg["norms"][0], "pegrad/cos_gr_ge": dg["cos_to_top"][-1], "pegrad/norm_ge": dg["norms"][-1],
+                        "pegrad/norm_ge_perp": dg["perp_norms"][-1], "pegrad/rescale_frac": dg["rescaled"][-1]})
         off = 0
         for p in L.actor_params:
             p.grad = update[off:off + p.numel()].view_as(p).clone()
@@ -686,9 +655,8 @@ def main(args: Args) -> str:
         torch.set_num_threads(args.num_threads)
     run_harness.seed_everything(args.seed, args.torch_deterministic)
     device = run_harness.pick_device(args.cuda)
-    venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, fixed_command=None,
-                     domain_randomization=args.domain_randomization, obs_noise=args.obs_noise,
-                     num_threads=args.env_threads)
+    venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, num_threads=args.env_threads,
+                     **env_options(args))
     reward_dt = float(venv.reward_dt_scale)  # the style reward is scaled like every env reward term
     demos = load_demos(args.demo_path)
     demo_rng, shuffle_rng = np.random.default_rng(args.seed + 12345), np.random.default_rng(args.seed + 54321)
@@ -724,7 +692,7 @@ def main(args: Args) -> str:
 
     def run_eval(step: int, carry) -> None:
         pol = load_policy({"args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim, **L.state_dict()}, device)
-        m = evaluate(pol, args, seed=args.seed + 1000)
+        m = run_protocols(pol, ProtocolConfig.of(asdict(args), args.eval_episodes, args.energy), seed=args.seed + 1000)
         progress.write(format_protocols(m, step))
         for k in ("return", "energy", "energy_per_step", "length", *(k for k in m if "/" in k)):
             writer.add_scalar(f"eval/{k}", m[k], step)

@@ -22,7 +22,7 @@ A robot that falls (its episode ends) is marked failed and no longer measured. U
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -32,16 +32,34 @@ from envs.go2 import Go2VecEnv
 EVAL_OPTIONS = {"domain_randomization": False, "obs_noise": False}
 
 
-@dataclass(frozen=True)
-class ProtocolConfig:
+@dataclass
+class ProtocolFlags:
+    """The protocols' settings (``ppo_pegrad_go2.py``'s Args inherits them as flags)."""
+
+    stand_burnin_s: float = 2.0
+    """standing: seconds of zero command before the measurement"""
+    stand_seconds: float = 20.0
+    """standing: measured seconds at zero command"""
+    walk_speed: float = 0.5
+    """walking: forward command (m/s)"""
+    walk_distance: float = 3.66
+    """walking: distance to cover (m, 12 ft)"""
+    walk_startup_s: float = 1.0
+    """walking: start-up seconds after the command switches on, not measured"""
+    walk_slowdown_s: float = 1.0
+    """walking: slow-down seconds at zero command after the distance, not measured"""
+
+
+@dataclass
+class ProtocolConfig(ProtocolFlags):
     robots: int = 8
     energy: str = "abs_torque"
-    stand_burnin_s: float = 2.0
-    stand_seconds: float = 20.0
-    walk_speed: float = 0.5
-    walk_distance: float = 3.66  # 12 ft
-    walk_startup_s: float = 1.0
-    walk_slowdown_s: float = 1.0
+
+    @classmethod
+    def of(cls, settings: dict, robots: int, energy: str) -> "ProtocolConfig":
+        """From any mapping holding the protocol flags (a script's Args as a dict, stored args)."""
+        names = {f.name for f in fields(ProtocolFlags)}
+        return cls(robots=robots, energy=energy, **{k: v for k, v in settings.items() if k in names})
 
 
 def eval_env(cfg: ProtocolConfig, seed: int, command) -> Go2VecEnv:

@@ -269,13 +269,9 @@ def run_episodes(policy, env, episodes: int, recorder=None, record_episodes: int
 def go2_protocols(policy, ckpt: dict, args) -> dict:
     """The standing, walking and return protocols of a Go2 checkpoint (envs.go2_protocols), with
     the protocol settings it was trained with and ``--episodes`` robots."""
-    import dataclasses
-
     from envs.go2_protocols import ProtocolConfig, run_protocols
 
-    names = {f.name for f in dataclasses.fields(ProtocolConfig)} - {"robots", "energy"}
-    cfg = ProtocolConfig(robots=args.episodes, energy=ckpt["args"].get("energy", "abs_torque"),
-                         **{k: v for k, v in ckpt["args"].items() if k in names})
+    cfg = ProtocolConfig.of(ckpt["args"], robots=args.episodes, energy=ckpt["args"].get("energy", "abs_torque"))
     return run_protocols(policy, cfg, args.seed)
 
 
