@@ -244,14 +244,12 @@ def test_bad_cli_input_is_one_line(argv, msg):
 def test_resume_without_total_timesteps_keeps_the_stored_budget(tmp_path):
     """A preempted 1300-step run resumed with a bare --resume stops at 1300, not at the
     2,000,000-step default (a subprocess with a timeout: the old rule would run for days)."""
-    import run_harness
-
     part = tmp_path / "part"
     cfg = {**TINY, "total_timesteps": 1300, "checkpoint_every": 1100}
     sac_pegrad.main(sac_pegrad.Args(**{**cfg, "total_timesteps": 1100}, run_dir=str(part)))
     ck = torch.load(part / "checkpoints" / "last.pt", weights_only=False)
     ck["args"]["total_timesteps"] = 1300  # as if preempted at 1100 on the way to 1300
-    run_harness.save_atomic(ck, str(part / "checkpoints" / "last.pt"))
+    torch.save(ck, part / "checkpoints" / "last.pt")
     (part / "DONE").unlink()
     p = run_cli("sac_pegrad.py", "--resume", str(part))
     assert p.returncode == 0, p.stderr
