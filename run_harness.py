@@ -323,7 +323,8 @@ class Progress:
     """
 
     def __init__(self, total: int, start: int = 0, print_every: int = 10_000, interactive: bool | None = None,
-                 hint: str = "", estimate_after: float = 20.0, window: float = 30.0, phase: str = ""):
+                 hint: str = "", estimate_after: float = 20.0, window: float = 30.0, phase: str = "",
+                 phase_until: int = 0):
         self.total, self.start, self.print_every = total, start, max(1, print_every)
         self.interactive = sys.stderr.isatty() if interactive is None else interactive
         self.latest: dict = {}
@@ -338,7 +339,7 @@ class Progress:
             self.bar = tqdm(total=total, initial=start, unit="step", dynamic_ncols=True, miniters=1,
                             mininterval=0.5, file=sys.stderr, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
                             "[{elapsed}{postfix}]")
-        self.step, self.phase = start, phase
+        self.step, self.phase, self.phase_until = start, phase, phase_until  # a first phase's end
         _RUN["progress"] = self
 
     def sps(self) -> float:
@@ -368,9 +369,13 @@ class Progress:
             self.bar.update(step - prev)
             if now - self._last_draw >= 1.0:
                 sps = self.sps()
-                eta = _fmt_duration((self.total - step) / sps) if sps > 0 else "?"
-                phase = f"{self.phase}, " if self.phase else ""
-                self.bar.set_postfix_str(f"{phase}{sps:.3g} steps/s, ETA {eta}, {self._status()}")
+                if step < self.phase_until:  # the whole run's ETA is unknown until the next phase runs
+                    left = _fmt_duration((self.phase_until - step) / sps) if sps > 0 else "?"
+                    eta = f"{self.phase} ({left} left)"
+                else:
+                    eta = (f"{self.phase}, " if self.phase else "") + "ETA " + (
+                        _fmt_duration((self.total - step) / sps) if sps > 0 else "?")
+                self.bar.set_postfix_str(f"{sps:.3g} steps/s, {eta}, {self._status()}")
                 self._last_draw = now
         elif step // self.print_every > prev // self.print_every:
             print(f"step={step} {self._status()} SPS={int(self.sps())}", flush=True)

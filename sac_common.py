@@ -245,7 +245,7 @@ def make_progress(args, start: int, device):
     duration estimate points to ``--arch mlp``."""
     slow = torch.device(device).type == "cpu" and args.arch == "simba" and args.total_timesteps >= 1_000_000
     return run_harness.Progress(args.total_timesteps, start, args.print_every, estimate_after=15.0,
-                                phase=f"random warm-up to step {args.learning_starts:,}",
+                                phase=f"random warm-up to step {args.learning_starts:,}", phase_until=args.learning_starts,
                                 hint="; the paper's SimBa settings on a CPU: try `--arch mlp --total-timesteps "
                                 "100000` for a quick look" if slow else "")
 
