@@ -46,7 +46,7 @@ import torch.nn.functional as F
 
 import run_harness
 from envs.energy import ENERGY_MODES
-from envs.go2_protocols import ProtocolConfig, ProtocolFlags, run_protocols
+from envs.go2_protocols import ProtocolConfig, ProtocolFlags, format_protocols, run_protocols
 
 SCRIPT = "ppo_pegrad_go2"
 ENV_ID = "go2-saw"
@@ -350,10 +350,8 @@ class Discriminator(nn.Module):
 
 
 def discriminator_loss(disc: Discriminator, demo_s, demo_s2, pol_s, pol_s2, gp_coef: float):
-    """BCE (demo = 1, policy = 0) + gp_coef * E_demo ||d logit / d x||^2 (x = normalised input).
-
-    Returns (loss, diagnostics dict of 0-dim tensors: bce, grad_penalty, acc_demo, acc_policy).
-    """
+    """BCE (demo = 1, policy = 0) + gp_coef * E_demo ||d logit / d x||^2 (x = normalised input);
+    returns (loss, diagnostics dict of 0-dim tensors: bce, grad_penalty, acc_demo, acc_policy)."""
     xd = disc.normalize(torch.cat([demo_s, demo_s2], -1)).detach().requires_grad_(True)
     ld = disc.logits_normalized(xd)
     lp = disc(pol_s, pol_s2)
@@ -367,12 +365,9 @@ def discriminator_loss(disc: Discriminator, demo_s, demo_s2, pol_s, pol_s2, gp_c
     return loss, diag
 
 
-# ---------- Methods: objectives, signs, critics
-
-def objectives(method: str) -> tuple[str, ...]:
-    """Objectives with a critic, in priority order (row 0 of the projection is the top)."""
-    return {"pegrad": ("task", "energy"), "lambda": ("task", "energy"),
-            "penalty": ("task",), "pegrad-chain": ("task", "style", "energy")}[method]
+# ---------- Methods: their objectives with a critic, in priority order (row 0 of the projection is the top)
+OBJECTIVES = {"pegrad": ("task", "energy"), "lambda": ("task", "energy"), "penalty": ("task",),
+              "pegrad-chain": ("task", "style", "energy")}
 
 
 def objective_rewards(method: str, task_r, style_r, energy, torque_term, args) -> torch.Tensor:
@@ -422,8 +417,7 @@ def parse_args(argv=None) -> Args:
 # ---------- The deployable policy (the evaluation protocols: envs/go2_protocols.py)
 
 def env_options(args: Args) -> dict:
-    """Extra ``envs.make_env("go2-saw", energy=args.energy, **options)`` kwargs of the training env
-    (evaluations turn both off: ``envs.go2_protocols.EVAL_OPTIONS``)."""
+    """The training env's ``envs.make_env("go2-saw", **options)`` kwargs (evaluations: EVAL_OPTIONS)."""
     return {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
 
 
@@ -465,9 +459,7 @@ class Learner:
         self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=args.disc_learning_rate, eps=1e-5)
         self.actor_params = list(self.actor.parameters())
 
-    @property
-    def lr(self) -> float:
-        return self.actor_opt.param_groups[0]["lr"]
+    lr = property(lambda self: self.actor_opt.param_groups[0]["lr"])
 
     def set_lr(self, lr: float) -> None:
         for g in self.actor_opt.param_groups + self.critic_opt.param_groups:
@@ -575,10 +567,8 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
                             f"pegrad/norm_{objs[k]}_perp": dg["perp_norms"][k], f"pegrad/rescale_frac_{objs[k]}": dg["rescaled"][k]})
             out.update({"pegrad/norm_gr": dg["norms"][0], "pegrad/cos_gr_ge": dg["cos_to_top"][-1], "pegrad/norm_ge": dg["norms"][-1],
                         "pegrad/norm_ge_perp": dg["perp_norms"][-1], "pegrad/rescale_frac": dg["rescaled"][-1]})
-        off = 0
-        for p in L.actor_params:
-            p.grad = update[off:off + p.numel()].view_as(p).clone()
-            off += p.numel()
+        for p, g in zip(L.actor_params, update.split([p.numel() for p in L.actor_params])):
+            p.grad = g.view_as(p).clone()
     else:
         top_loss.backward()
     nn.utils.clip_grad_norm_(L.actor_params, args.max_grad_norm)
@@ -614,11 +604,10 @@ def update_disc(L: Learner, args: Args, pol_s, pol_s2, demo_s, demo_s2) -> dict:
 
 def adapt_lr(L: Learner, args: Args, approx_kl: float) -> None:
     """legged_gym's adaptive schedule: lr / 1.5 above 2x the desired KL, x 1.5 below half of it."""
-    if args.desired_kl > 0:
-        if approx_kl > 2.0 * args.desired_kl:
-            L.set_lr(max(1e-5, L.lr / 1.5))
-        elif 0.0 < approx_kl < 0.5 * args.desired_kl:
-            L.set_lr(min(1e-2, L.lr * 1.5))
+    if args.desired_kl > 0 and approx_kl > 2.0 * args.desired_kl:
+        L.set_lr(max(1e-5, L.lr / 1.5))
+    elif args.desired_kl > 0 and 0.0 < approx_kl < 0.5 * args.desired_kl:
+        L.set_lr(min(1e-2, L.lr * 1.5))
 
 
 def log_iteration(writer, step: int, stats: dict, buf: Rollout, style, L: Learner, eps: dict, totals: dict, times) -> str:
@@ -639,16 +628,14 @@ def log_iteration(writer, step: int, stats: dict, buf: Rollout, style, L: Learne
         for tag, v in (("episodic_return", np.mean(eps["r"])), ("episodic_length", np.mean(eps["l"])), ("episodic_energy", np.mean(eps["e"])),
                        ("episodic_energy_per_step", np.mean(np.asarray(eps["e"]) / np.maximum(eps["l"], 1)))):
             writer.add_scalar(f"charts/{tag}", float(v), step)
-    return (f"step {step} SPS {sps} (rollout {times['rollout']:.1f}s update {times['update']:.1f}s) "
-            f"task_r/step {buf.task.mean().item():.4f} style/step {style.mean().item():.4f} "
-            f"energy/step {buf.energy.mean().item():.2f} disc_acc {acc:.2f}"
-            + (f" ep_return {np.mean(eps['r']):.2f} ep_len {np.mean(eps['l']):.0f}" if eps["r"] else ""))
+    return (f"step {step} SPS {sps} (rollout {times['rollout']:.1f}s update {times['update']:.1f}s) task_r/step "
+            f"{buf.task.mean().item():.4f} style/step {style.mean().item():.4f} energy/step {buf.energy.mean().item():.2f} "
+            f"disc_acc {acc:.2f}" + (f" ep_return {np.mean(eps['r']):.2f} ep_len {np.mean(eps['l']):.0f}" if eps["r"] else ""))
 
 
 def main(args: Args) -> str:
     import envs
     from envs.go2 import Go2VecEnv, load_demos
-    from envs.go2_protocols import format_protocols
 
     args, ckpt = run_harness.resume_args(args, SCRIPT)
     if args.num_threads > 0:
@@ -661,7 +648,7 @@ def main(args: Args) -> str:
     demos = load_demos(args.demo_path)
     demo_rng, shuffle_rng = np.random.default_rng(args.seed + 12345), np.random.default_rng(args.seed + 54321)
     obs_dim, act_dim, amp_dim = venv.obs_dim, venv.act_dim, int(np.asarray(demos.frames).shape[1])
-    objs = objectives(args.method)
+    objs = OBJECTIVES[args.method]
     L = Learner(args, obs_dim, act_dim, demos, len(objs), device)
     buf = Rollout(args, obs_dim, act_dim, len(objs), amp_dim, device)
     batch_size = args.num_envs * args.num_steps

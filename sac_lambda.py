@@ -34,7 +34,7 @@ import torch.nn.functional as F
 import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
-from sac_common import ObsNormalizer, assign_flat_grad, env_options, log_scalars, make_env, normalize
+from sac_common import ObsNormalizer, assign_flat_grad, log_scalars, make_env, normalize
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 

@@ -49,7 +49,7 @@ import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
 from sac_common import (ObsNormalizer, adam_moments, adam_precond, adam_step, assign_flat_grad,  # noqa: F401
-                        env_options, log_scalars, make_env, normalize, step_diagnostics)
+                        log_scalars, make_env, normalize, step_diagnostics)
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
