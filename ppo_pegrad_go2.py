@@ -659,10 +659,11 @@ def main(args: Args) -> str:
     amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
     if ckpt is not None:
         L.load_state_dict(ckpt)
-        s = {k: ckpt[k] for k in s}
-        venv = envs.restore_env(venv, ckpt["env_state"])
-        next_obs, amp_prev = ckpt["next_obs"], ckpt["amp_prev"]
-        run_harness.set_rng_state(ckpt["rng"], device, demo=demo_rng, shuffle=shuffle_rng)
+        s = {k: ckpt.get(k, v) for k, v in s.items()}
+        venv, next_obs, amp_prev = envs.restore_env(venv, ckpt["env_state"]), ckpt["next_obs"], ckpt["amp_prev"]
+        run_harness.set_rng_state(ckpt["rng"] if "py_rng" not in ckpt else run_harness.legacy_rng_state(  # older
+            ckpt, "py_rng", "np_rng", "torch_rng", "cuda_rng", demo="demo_rng", shuffle="shuffle_rng"), device,
+            demo=demo_rng, shuffle=shuffle_rng)
     writer = run_harness.open_run(args, f"runs/{ENV_ID}__{args.exp_name}__{args.seed}__{int(time.time())}",
                                   s["global_step"], ckpt is not None, device)
     progress = run_harness.Progress(num_iterations * batch_size, s["global_step"], print_every=10 ** 18)

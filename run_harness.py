@@ -109,8 +109,9 @@ def load_checkpoint(path: str, script: str | None = None) -> dict:
         except Exception as e:  # corrupt or truncated file
             first = str(e).splitlines()[0] if str(e) else ""
             fail(f"cannot read checkpoint {path}: {type(e).__name__}: {first}")
-    if script is not None and (not isinstance(ckpt, dict) or ckpt.get("script") != script
-                               or not ckpt.get("resumable")):
+    # "actor_optimizer"/"actor_opt": full checkpoints written before this module existed (still resumable)
+    full = isinstance(ckpt, dict) and (ckpt.get("resumable") or "actor_optimizer" in ckpt or "actor_opt" in ckpt)
+    if script is not None and (not full or ckpt.get("script") != script):
         fail(f"{path} is not a full {script} checkpoint (use checkpoints/last.pt of a {script} run)")
     return ckpt
 
@@ -269,6 +270,14 @@ def rng_state(device=None, **generators) -> dict:
             "cuda": torch.cuda.get_rng_state_all() if device is not None and torch.device(device).type == "cuda"
             else None,
             "generators": {k: g.bit_generator.state for k, g in generators.items()}}
+
+
+def legacy_rng_state(ckpt: dict, py: str, np_: str, torch_: str, cuda: str, **generators) -> dict:
+    """The :func:`rng_state` of a checkpoint written before this module (its own key names)."""
+    c = ckpt.get(cuda)
+    return {"py": ckpt[py], "np": ckpt[np_], "torch": ckpt[torch_],
+            "cuda": None if c is None else (c if isinstance(c, (list, tuple)) else [c]),
+            "generators": {k: ckpt[v] for k, v in generators.items()}}
 
 
 def set_rng_state(st: dict, device=None, **generators) -> None:

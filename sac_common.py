@@ -273,5 +273,7 @@ def restore(ckpt: dict, L, obs_rms, rb, rng, env, s: dict):
         print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
     else:
         rb.load_state_dict(ckpt["buffer"])
-    run_harness.set_rng_state(ckpt["rng"], L.device, warmup=rng)
-    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], {k: ckpt[k] for k in s}
+    st = ckpt["rng"] if "py_random" not in ckpt else run_harness.legacy_rng_state(  # written before run_harness
+        ckpt, "py_random", "np_random", "torch_rng", "cuda_rng", warmup="rng")
+    run_harness.set_rng_state(st, L.device, warmup=rng)
+    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], {k: ckpt.get(k, v) for k, v in s.items()}

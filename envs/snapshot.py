@@ -25,6 +25,9 @@ def env_state(env) -> dict:
 
 
 def restore_env(env, state: dict):
+    if "kind" not in state:  # a bare ``get_state()`` dict (PPO checkpoints before the shared harness)
+        env.unwrapped.set_state(state)
+        return env
     if state["kind"] == "state":
         if state["stats"] is not None:
             env.set_stats_state(state["stats"])

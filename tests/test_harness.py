@@ -222,3 +222,21 @@ def test_onnx_export_gives_the_torchscript_actions(tmp_path):
     meta = json.load(open(os.path.join(ex, "policy.json")))
     assert [row["name"] for row in meta["obs_layout"]] == [n for n, _, _ in go2.OBS_LAYOUT]
     assert meta["files"] == {"torchscript": "policy.pt", "onnx": "policy.onnx"}
+
+
+def test_checkpoints_written_before_the_harness_still_resume(tmp_path):
+    """A sweep started with the old scripts resumes with the new ones: old RNG key names, a bare
+    Go2VecEnv state, no fault counters (the checkpoint is rewritten here in the old layout)."""
+    d = str(tmp_path / "old")
+    P.main(P.parse_args(TINY + ["--total-timesteps", "64", "--run-dir", d]))
+    path = os.path.join(d, "checkpoints", "last.pt")
+    ck = torch.load(path, weights_only=False)
+    rng = ck.pop("rng")
+    ck.update(py_rng=rng["py"], np_rng=rng["np"], torch_rng=rng["torch"], cuda_rng=None,
+              demo_rng=rng["generators"]["demo"], shuffle_rng=rng["generators"]["shuffle"],
+              env_state=ck["env_state"]["env"])
+    for k in ("resumable", "totals"):
+        ck.pop(k)
+    torch.save(ck, path)
+    P.main(P.parse_args(["--resume", d, "--total-timesteps", "128"]))
+    assert open(os.path.join(d, "DONE")).read().strip() == "128"

@@ -256,3 +256,20 @@ def test_resume_without_total_timesteps_keeps_the_stored_budget(tmp_path):
     assert (part / "DONE").read_text().strip() == "1300"
     assert torch.load(part / "checkpoints" / "last.pt", weights_only=False)["global_step"] == 1300
     assert "resumed at step 1,100" in p.stdout
+
+
+def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
+    """Runs a sweep started with the old script resume with this one (old RNG keys, no
+    'resumable' flag, no fault counters; the checkpoint is rewritten here in the old layout)."""
+    part = tmp_path / "part"
+    sac_pegrad.main(sac_pegrad.Args(**{**TINY, "total_timesteps": 1100}, run_dir=str(part)))
+    path = part / "checkpoints" / "last.pt"
+    ck = torch.load(path, weights_only=False)
+    rng = ck.pop("rng")
+    ck.update(py_random=rng["py"], np_random=rng["np"], torch_rng=rng["torch"], cuda_rng=None,
+              rng=rng["generators"]["warmup"])
+    for k in ("resumable", "skipped_updates", "physics_resets"):
+        ck.pop(k)
+    torch.save(ck, path)
+    sac_pegrad.main(sac_pegrad.Args(resume=str(part), total_timesteps=1200))
+    assert (part / "DONE").read_text().strip() == "1200"
