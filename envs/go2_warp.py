@@ -23,7 +23,7 @@ there; nothing is redefined here). What runs where:
   backends' ``mj_setConst`` does, in batched torch (:class:`InertiaConstants`).
 
 **The difference from the C backends (the one place it is documented):** ``reset``, ``step``,
-``final_obs``, ``info`` values, ``amp_obs()``, ``base_pos()``, ``base_lin_vel()`` and
+``final_obs``, ``info`` values (``reset`` returns ``(obs, info)`` as on the C backends), ``amp_obs()``, ``base_pos()``, ``base_lin_vel()`` and
 ``commands`` are **torch tensors on the env's device** (float32; booleans for the flags; int64
 episode lengths) instead of numpy arrays; ``step`` takes a tensor (or anything
 ``torch.as_tensor`` accepts). The physics runs in float32 (MuJoCo Warp's precision) instead of
@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -382,6 +383,12 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
         self.max_episode_steps = go2.MAX_EPISODE_STEPS
         self.joint_names = go2.JOINT_NAMES
         self.backend = "warp"
+        # gymnasium.vector.VectorEnv attributes, as the C backends set them
+        self.metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (go2.OBS_DIM,), np.float32)
+        self.single_action_space = gym.spaces.Box(-go2.ACTION_CLIP, go2.ACTION_CLIP, (go2.ACT_DIM,), np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, n)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
         # task constants on the device
         lay = self.sim.layout
         self._qpos_adr = torch.as_tensor(lay.qpos_adr, device=dev)
@@ -422,12 +429,13 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
     def seed(self, seed) -> None:
         self.sampler = TorchSampler(self.num_envs, self.device, seed, self.nbody)
 
-    def reset(self, seed: int | None = None) -> torch.Tensor:
-        """Reset every env (``seed`` reseeds the generator); returns (N, 48) float32 on the device."""
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset every env (``seed`` reseeds the generator); returns ``(obs (N, 48) float32 on the
+        device, {"command": (N, 3)})``."""
         if seed is not None:
             self.seed(seed)
         self._reset(self._all)
-        return self._observe(self._all)
+        return self._observe(self._all), {"command": self.commands_t.clone()}
 
     def _reset(self, mask: torch.Tensor) -> None:
         s = self.sim
@@ -494,7 +502,8 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
     def step(self, actions):
         n, s, W = self.num_envs, self.sim, self._weights_dt
         a = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(n, go2.ACT_DIM)
-        a = torch.nan_to_num(a, nan=0.0).clamp(-go2.ACTION_CLIP, go2.ACTION_CLIP)
+        bad_action = ~torch.isfinite(a).all(-1)  # simulated with a zero action, then ended (as the C backends)
+        a = torch.where(bad_action[:, None], 0.0, a).clamp(-go2.ACTION_CLIP, go2.ACTION_CLIP)
         targets = self._default + go2.ACTION_SCALE * a
         s.step(targets[:, self._q_to_act])
         self.last_actions.copy_(a)
@@ -531,6 +540,13 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
         base_contact = s.base_contact.bool()
         terminated = base_contact | (roll.abs() > go2.MAX_ROLL) | (pitch.abs() > go2.MAX_PITCH) | \
             (height < go2.MIN_BASE_HEIGHT)
+        # faults end the episode (terminated, info["physics_unstable"]) as on the C backends; no host sync
+        unstable = bad_action | ~torch.isfinite(s.qpos).all(-1) | ~torch.isfinite(s.qvel).all(-1) | \
+            ~(torch.isfinite(e_abs) & torch.isfinite(e_mech) & torch.isfinite(tau_sq))
+        terminated = terminated | unstable
+        terms = {k: torch.where(unstable, 0.0, torch.nan_to_num(v)) for k, v in terms.items()}
+        reward = torch.where(unstable, 0.0, reward)
+        e_abs, e_mech, tau_sq = (torch.where(unstable, 0.0, x) for x in (e_abs, e_mech, tau_sq))
         truncated = (self.episode_step >= go2.MAX_EPISODE_STEPS) & ~terminated
         energy = e_mech if self.energy == "mech_power" else e_abs  # gear 1: abs_torque == abs_actuator_force
         self.ep_return += reward
@@ -550,10 +566,10 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
         info = {"reward_terms": terms, "energy": energy, "energy_abs_torque": e_abs,
                 "energy_abs_actuator_force": e_abs, "energy_mech_power": e_mech,
                 "amp_obs": amp, "command": self.commands_t.clone(), "torque_sq": tau_sq,
-                "base_contact": base_contact, "_episode": done,
+                "base_contact": base_contact, "physics_unstable": unstable, "_episode": done, "_final_obs": done,
                 "episode": {"r": torch.where(done, self.ep_return, 0.0), "l": torch.where(done, self.episode_step, 0),
                             "e": torch.where(done, self.ep_energy, 0.0)}}
-        info["final_obs"] = torch.where(done[:, None], obs, 0.0)
+        info["final_obs"] = torch.where(done[:, None], torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
         if self._masked_resets or bool(done.any()):
             self._reset(done)
             obs = torch.where(done[:, None], self._observe(done), obs)

@@ -319,7 +319,7 @@ def test_batched_equals_single_envs():
     n, seed, steps = 3, 11, 120
     venv = go2.Go2VecEnv(num_envs=n, seed=seed, backend="rollout", num_threads=2)
     singles = [go2.make("saw", seed=seed + i) for i in range(n)]
-    obs_v = venv.reset()
+    obs_v, _ = venv.reset()
     obs_s = np.stack([e.reset()[0] for e in singles])
     np.testing.assert_array_equal(obs_v, obs_s)
     rng = np.random.default_rng(0)
@@ -350,7 +350,7 @@ def test_rollout_and_loop_backends_identical():
     out = []
     for backend in ("rollout", "loop"):
         venv = go2.Go2VecEnv(num_envs=4, seed=2, backend=backend)
-        obs = [venv.reset()]
+        obs = [venv.reset()[0]]
         rng = np.random.default_rng(5)
         e = []
         for _ in range(40):
@@ -365,7 +365,7 @@ def test_rollout_and_loop_backends_identical():
 
 def test_vec_env_contract():
     venv = go2.Go2VecEnv(num_envs=2, seed=0, fixed_command=(0.5, 0.0, 0.0))
-    obs = venv.reset()
+    obs, _ = venv.reset()
     assert obs.shape == (2, 48) and obs.dtype == np.float32
     assert (venv.num_envs, venv.obs_dim, venv.act_dim) == (2, 48, 12) and venv.dt == pytest.approx(0.02)
     assert venv.kp == 20 and venv.kd == 0.5 and venv.action_scale == 0.25
@@ -622,11 +622,12 @@ def test_warp_matches_rollout_backend(warp_backend, device):
     assert isinstance(w, warp_backend.Go2WarpVecEnv) and isinstance(w, go2.Go2VecEnv)
     assert w.sim.model_options == go2.GPU_MODEL_OPTIONS and w.device.type == device
     w.sampler = _ReplayCStreams(seed, n, w.nbody, w.device)
-    oc, ow = c.reset(), w.reset()
+    (oc, _), (ow, info0) = c.reset(), w.reset()
     assert torch.is_tensor(ow) and ow.dtype == torch.float32 and ow.device.type == device
 
     def np_(x):
         return x.detach().cpu().numpy()
+    np.testing.assert_allclose(np_(info0["command"]), c.commands, atol=1e-6)
     np.testing.assert_allclose(np_(ow), oc, atol=1e-6)
     sim = c._task.sim
     np.testing.assert_allclose(np_(w.sim.body_mass), [sim.model(i).body_mass for i in range(n)], rtol=1e-6)
@@ -705,8 +706,9 @@ def test_warp_standing_and_demo_replay(warp_backend):
 def test_warp_contract_and_state_round_trip(warp_backend):
     import torch
     w = go2.Go2VecEnv(num_envs=2, seed=0, backend="warp", device="cpu", fixed_command=(0.5, 0.0, 0.0))
-    obs = w.reset()
+    obs, _ = w.reset()
     assert obs.shape == (2, 48) and obs.device.type == "cpu" and w.device.type == "cpu"
+    assert w.single_observation_space.shape == (48,) and w.action_space.shape == (2, 12)
     assert (w.num_envs, w.obs_dim, w.act_dim, w.dt, w.kp, w.kd) == (2, 48, 12, go2.DT, go2.KP, go2.KD)
     np.testing.assert_array_equal(w.default_dof_pos, go2.DEFAULT_DOF_POS)
     obs, rew, te, tr, info = w.step(torch.zeros(2, 12))
@@ -734,8 +736,13 @@ def test_warp_contract_and_state_round_trip(warp_backend):
     runs = []
     for graph in (True, False):
         g = go2.Go2VecEnv(num_envs=2, seed=5, backend="warp", device="cpu", graph=graph)
-        runs.append(torch.stack([g.reset()] + [g.step(a)[0] for a in acts[:5]]))
+        runs.append(torch.stack([g.reset()[0]] + [g.step(a)[0] for a in acts[:5]]))
     torch.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
+    bad = torch.zeros(2, 12)
+    bad[1, 3] = float("nan")
+    obs, rew, te, tr, info = w2.step(bad)  # a fault ends that env's episode, as on the C backends
+    assert te.tolist() == [False, True] and info["physics_unstable"].tolist() == [False, True]
+    assert info["_final_obs"][1] and torch.isfinite(obs).all() and rew[1] == 0 and info["energy"][1] == 0
     with pytest.raises(envs.EnvError, match="valid choices: cuda, cpu"):
         go2.Go2VecEnv(num_envs=1, backend="warp", device="tpu")
     with pytest.raises(envs.EnvError, match="needs backend='warp'"):

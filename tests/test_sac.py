@@ -196,17 +196,19 @@ def test_resume_continues_exactly(tmp_path):
 
 
 def test_interrupted_checkpoint_write_keeps_previous(tmp_path, monkeypatch):
+    import run_harness  # every script saves through it
+
     path = str(tmp_path / "checkpoints" / "last.pt")
-    sac_pegrad.save_atomic({"global_step": 1}, path)
+    run_harness.save_atomic({"global_step": 1}, path)
 
     def dying_save(obj, f, *a, **k):
         with open(f, "wb") as fh:
             fh.write(b"partial")
         raise KeyboardInterrupt  # killed mid-write
 
-    monkeypatch.setattr(sac_pegrad.torch, "save", dying_save)
+    monkeypatch.setattr(run_harness.torch, "save", dying_save)
     with pytest.raises(KeyboardInterrupt):
-        sac_pegrad.save_atomic({"global_step": 2}, path)
+        run_harness.save_atomic({"global_step": 2}, path)
     monkeypatch.undo()
     assert torch.load(path, weights_only=False)["global_step"] == 1
 
@@ -237,3 +239,37 @@ def test_bad_cli_input_is_one_line(argv, msg):
     err = p.stderr.strip().splitlines()
     err = [line for line in err if "WARNING" not in line and "GLFW" not in line and "warnings.warn" not in line]
     assert len(err) == 1 and err[0].startswith("error: ") and msg in err[0], p.stderr
+
+
+def test_resume_without_total_timesteps_keeps_the_stored_budget(tmp_path):
+    """A preempted 1300-step run resumed with a bare --resume stops at 1300, not at the
+    2,000,000-step default (a subprocess with a timeout: the old rule would run for days)."""
+    part = tmp_path / "part"
+    cfg = {**TINY, "total_timesteps": 1300, "checkpoint_every": 1100}
+    sac_pegrad.main(sac_pegrad.Args(**{**cfg, "total_timesteps": 1100}, run_dir=str(part)))
+    ck = torch.load(part / "checkpoints" / "last.pt", weights_only=False)
+    ck["args"]["total_timesteps"] = 1300  # as if preempted at 1100 on the way to 1300
+    torch.save(ck, part / "checkpoints" / "last.pt")
+    (part / "DONE").unlink()
+    p = run_cli("sac_pegrad.py", "--resume", str(part))
+    assert p.returncode == 0, p.stderr
+    assert (part / "DONE").read_text().strip() == "1300"
+    assert torch.load(part / "checkpoints" / "last.pt", weights_only=False)["global_step"] == 1300
+    assert "resumed at step 1,100" in p.stdout
+
+
+def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
+    """Runs a sweep started with the old script resume with this one (old RNG keys, no
+    'resumable' flag, no fault counters; the checkpoint is rewritten here in the old layout)."""
+    part = tmp_path / "part"
+    sac_pegrad.main(sac_pegrad.Args(**{**TINY, "total_timesteps": 1100}, run_dir=str(part)))
+    path = part / "checkpoints" / "last.pt"
+    ck = torch.load(path, weights_only=False)
+    rng = ck.pop("rng")
+    ck.update(py_random=rng["py"], np_random=rng["np"], torch_rng=rng["torch"], cuda_rng=None,
+              rng=rng["generators"]["warmup"])
+    for k in ("resumable", "skipped_updates", "physics_resets"):
+        ck.pop(k)
+    torch.save(ck, path)
+    sac_pegrad.main(sac_pegrad.Args(resume=str(part), total_timesteps=1200))
+    assert (part / "DONE").read_text().strip() == "1200"

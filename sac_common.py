@@ -1,0 +1,279 @@
+"""What the three SAC scripts share that is not their algorithm (CleanRL keeps the like in
+``cleanrl_utils`` and in Gymnasium's wrappers): the running observation normaliser, the
+checkpoint -> policy loader, the deterministic evaluation (with the energy critic's bias
+against the Monte-Carlo energy), what Adam does with a gradient (its next step, and its diagonal
+preconditioner, the metric of ``--projection adam``), writing a flat gradient into the
+parameters, and the log-interval scalars. The networks, the buffer, the projection, the update
+steps and the loop stay in each script.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+import run_harness
+
+
+class ObsNormalizer:
+    """Running mean/variance (parallel Welford, count starts at 1e-4); ``(x - mean) / sqrt(var + 1e-8)``."""
+
+    def __init__(self, dim: int, enabled: bool = True):
+        self.enabled = enabled
+        self.mean = np.zeros(dim)
+        self.var = np.ones(dim)
+        self.count = 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        if not self.enabled:
+            return
+        x = np.asarray(x, np.float64).reshape(-1, self.mean.size)
+        b_mean, b_var, b = x.mean(0), x.var(0), x.shape[0]
+        delta, tot = b_mean - self.mean, self.count + b
+        self.mean = self.mean + delta * b / tot
+        self.var = (self.var * self.count + b_var * b + delta**2 * self.count * b / tot) / tot
+        self.count = tot
+
+    def torch_stats(self, device):
+        if not self.enabled:
+            return None
+        inv = 1.0 / np.sqrt(self.var + 1e-8)
+        return (torch.as_tensor(self.mean, dtype=torch.float32, device=device),
+                torch.as_tensor(inv, dtype=torch.float32, device=device))
+
+    def state_dict(self):
+        return {"mean": self.mean, "var": self.var, "count": self.count, "enabled": self.enabled}
+
+    def load_state_dict(self, d):
+        self.mean, self.var, self.count, self.enabled = d["mean"], d["var"], d["count"], d["enabled"]
+
+
+def normalize(x: torch.Tensor, stats):
+    return x if stats is None else (x - stats[0]) * stats[1]
+
+
+def load_policy(ckpt: dict, args_cls, actor_cls, device="cpu"):
+    """Deterministic policy ``obs (N, obs_dim) -> action (N, act_dim)`` from a checkpoint dict."""
+    fields = {f.name for f in dataclasses.fields(args_cls)}
+    args = args_cls(**{k: v for k, v in ckpt["args"].items() if k in fields})
+    actor = actor_cls(ckpt["obs_dim"], ckpt["act_dim"], args).to(device)
+    actor.load_state_dict(ckpt["actor"])
+    actor.eval()
+    norm = ObsNormalizer(ckpt["obs_dim"])
+    norm.load_state_dict(ckpt["obs_rms"])
+    stats = norm.torch_stats(device)
+
+    @torch.no_grad()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(np.asarray(obs, np.float32), device=device).reshape(-1, ckpt["obs_dim"])
+        return actor.act(normalize(x, stats)).cpu().numpy()
+
+    return policy
+
+
+def evaluate(actor, stats, args, device, make_env, qf=None, energy_scale=None) -> dict:
+    """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time).
+
+    With ``qf`` and ``energy_scale``, also the energy critic's bias: ``Q_e(s_t, a_t)`` at the
+    evaluated states and actions against the Monte-Carlo discounted energy ``sum_k gamma^k
+    e_{t+k}`` of the same episode, over the steps whose discounted tail beyond a time-limit
+    truncation weighs < 1e-3 (all steps of a terminated episode). The critic's targets
+    follow the stochastic policy, so part of the gap is the policy's noise, not critic error.
+    """
+    env = make_env(args, seed=args.seed + 100_000)  # the script's make_env(args, seed)
+    rets, energies, lengths = [], [], []
+    q_pred = q_mc = 0.0
+    n_q = 0
+    horizon = int(np.ceil(np.log(1e-3) / np.log(args.gamma))) if 0 < args.gamma < 1 else 0
+    for ep in range(args.eval_episodes):
+        obs, _ = env.reset(seed=args.seed + 100_000 + ep)
+        xs, acts, es = [], [], []
+        while True:
+            with torch.no_grad():
+                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats)
+                a = actor.act(x)[0]
+            obs, _, term, trunc, info = env.step(a.cpu().numpy())
+            xs.append(x[0]); acts.append(a); es.append(info["energy"])
+            if term or trunc:
+                ep_info = info["episode"]
+                rets.append(ep_info["r"]); energies.append(ep_info["e"]); lengths.append(ep_info["l"])
+                break
+        n_valid = len(es) if term else max(len(es) - horizon, 0)
+        if qf is not None and energy_scale is not None and n_valid > 0:
+            g = np.zeros(len(es))
+            acc = 0.0
+            for t in range(len(es) - 1, -1, -1):
+                acc = es[t] + args.gamma * acc
+                g[t] = acc
+            with torch.no_grad():
+                q = qf(torch.stack(xs[:n_valid]), torch.stack(acts[:n_valid]))
+                qe = energy_scale * torch.max(q[2], q[3])
+            q_pred += float(qe.sum()); q_mc += float(g[:n_valid].sum()); n_q += n_valid
+    env.close()
+    out = {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
+           "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths))}
+    if n_q:
+        out.update(qe_pred=q_pred / n_q, qe_mc=q_mc / n_q, qe_bias=(q_pred - q_mc) / n_q,
+                   qe_rel_bias=(q_pred - q_mc) / max(abs(q_mc), 1e-12))
+    return out
+
+
+def adam_moments(opt: torch.optim.Adam, params):
+    """Flat ``exp_avg``, ``exp_avg_sq`` and the step count of a single-group Adam (zeros before its first step)."""
+    st = [opt.state.get(p, {}) for p in params]
+    m = torch.cat([s["exp_avg"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
+    v = torch.cat([s["exp_avg_sq"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
+    step = st[0]["step"].to(torch.float64) if st[0] else torch.zeros((), dtype=torch.float64, device=m.device)
+    return m, v, step  # float64 step: beta ** t in float32 would be off by ~1e-7, visible in 1 - beta2 ** t
+
+
+def adam_step(opt: torch.optim.Adam, params, grad: torch.Tensor) -> torch.Tensor:
+    """The flat parameter change Adam's next ``step()`` would apply for ``grad`` (nothing is applied)."""
+    g = opt.param_groups[0]
+    (beta1, beta2), eps, lr = g["betas"], g["eps"], g["lr"]
+    m, v, step = adam_moments(opt, params)
+    t = step + 1
+    m = beta1 * m + (1 - beta1) * grad
+    v = beta2 * v + (1 - beta2) * grad * grad
+    return -lr * (m / (1 - beta1 ** t)) / ((v / (1 - beta2 ** t)).sqrt() + eps)
+
+
+def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, eps: float = 1e-30) -> dict:
+    """What the optimiser actually does with ``update``: first-order effects of its applied step.
+
+    The energy part of the step is ``d_E = step(update) - step(g_R)`` from the same Adam state
+    (momentum common to both cancels). ``dLR_energy = g_R . d_E`` and ``dLE_energy = g_E . d_E``
+    are the first-order changes of L_R and L_E it causes; ``dLR_task = g_R . step(g_R)`` is the
+    task step's own (negative) change of L_R, the scale to read them against. The shares:
+    ``energy_raises_LE`` (``dLE_energy > 0``: the energy step does not descend L_E) and
+    ``energy_moves_LR`` (``|dLR_energy| > 0.1 |dLR_task|``). Gradient parts (from
+    ``actor_gradients(parts=...)``): ``norm_ge_entropy`` = ||alpha grad log pi||,
+    ``norm_ge_critic`` = ||c grad Q_e||, ``cos_ge_parts`` their cosine.
+    """
+    d = lambda x, y: (x.double() @ y.double())  # noqa: E731
+    d_task = adam_step(opt, params, g_r)
+    d_e = adam_step(opt, params, update) - d_task
+    dlr_e, dle_e, dlr_t = d(g_r, d_e), d(g_e, d_e), d(g_r, d_task)
+    h, c = parts["entropy"], parts["energy_critic"]
+    nh, nc = d(h, h).sqrt(), d(c, c).sqrt()
+    out = {
+        "step_dLR_task": dlr_t, "step_dLR_energy": dlr_e, "step_dLE_energy": dle_e,
+        "step_cos_gr_denergy": dlr_e / (d(g_r, g_r).sqrt() * d(d_e, d_e).sqrt()).clamp_min(eps),
+        "step_energy_raises_LE": (dle_e > 0).double(),
+        "step_energy_moves_LR": (dlr_e.abs() > 0.1 * dlr_t.abs()).double(),
+        "norm_ge_entropy": nh, "norm_ge_critic": nc, "cos_ge_parts": d(h, c) / (nh * nc).clamp_min(eps),
+    }
+    return {k: v.float() for k, v in out.items()}
+
+
+def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tensor:
+    """Diagonal ``P = 1 / (sqrt(v_hat) + eps)`` of Adam's next step, with ``v`` as a step on g_R alone leaves it.
+
+    Adam applies ``-lr m_hat / (sqrt(v_hat) + eps)``: the new gradient's own share of the step
+    is ``-lr (1 - beta1) / (1 - beta1^t) * P g``. Taking ``v`` after g_R (not after the final
+    update, which depends on P) leaves only the ``(1 - beta2)`` share of ``g_E_perp`` in ``v``
+    out of the metric, a second-order effect once ``v`` has history.
+    """
+    g = opt.param_groups[0]
+    beta2, eps = g["betas"][1], g["eps"]
+    _, v, step = adam_moments(opt, params)
+    v_hat = (beta2 * v + (1 - beta2) * g_r * g_r) / (1 - beta2 ** (step + 1))
+    return 1.0 / (v_hat.sqrt() + eps)
+
+
+def assign_flat_grad(params, flat: torch.Tensor) -> None:
+    i = 0
+    for p in params:
+        n = p.numel()
+        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
+        i += n
+
+
+def log_scalars(writer, step: int, logs: dict, diag: dict, L, s: dict, sps: int) -> None:
+    """The log-interval scalars: the latest losses, the projection's diagnostics averaged since the
+    last interval, alpha, the energy scale, the fault counters and SPS."""
+    for k, v in logs.items():
+        writer.add_scalar(k, float(v), step)
+    for k, vs in diag.items():
+        writer.add_scalar(k, float(torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in vs]).mean()), step)
+    diag.clear()
+    for tag, v in (("losses/alpha", L.alpha()), ("losses/energy_scale", s["energy_scale"]),
+                   ("losses/skipped_updates", s["skipped_updates"]), ("charts/physics_resets", s["physics_resets"]),
+                   ("charts/SPS", sps)):
+        writer.add_scalar(tag, v, step)
+
+
+def validate(args, non_negative=(), finite_non_negative=()) -> None:
+    """One-line errors for bad values of a SAC script's Args (tyro already checked the types and
+    the choices); each script adds its own flags' names."""
+    import envs
+
+    if args.env not in envs.list_envs():
+        try:
+            envs.make_env(args.env)
+        except envs.EnvError as e:
+            run_harness.fail(str(e))
+    run_harness.check_ranges(
+        args, at_least_1=("total_timesteps", "buffer_size", "batch_size", "hidden_dim", "policy_frequency",
+                          "eval_episodes", "log_every", "print_every"), unit_interval=("gamma",),
+        non_negative=("learning_starts", "eval_every", "checkpoint_every", "actor_blocks", "critic_blocks",
+                      "alpha", *non_negative), positive=("tau", "energy_weight"),
+        finite_non_negative=finite_non_negative)
+    if args.tau > 1 or not np.isfinite(args.energy_weight):
+        run_harness.fail("need --tau <= 1 and a finite --energy-weight")
+    if args.autotune and args.alpha <= 0:
+        run_harness.fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
+    if args.small_control and not args.env.startswith("h1-"):
+        run_harness.fail("--small-control applies to the h1-* tasks only")
+
+
+def env_options(args) -> dict:
+    return {"small_control": True} if args.small_control else {}
+
+
+def make_env(args, seed: int):
+    import envs
+
+    weights = None if args.energy_weight == 1.0 else args.energy_weight
+    return envs.make_env(args.env, seed=seed, energy=args.energy, energy_weights=weights, **env_options(args))
+
+
+def make_progress(args, start: int, device):
+    """The run's progress bar / status lines; on a CPU with the paper's SimBa settings the
+    duration estimate points to ``--arch mlp``."""
+    slow = torch.device(device).type == "cpu" and args.arch == "simba" and args.total_timesteps >= 1_000_000
+    return run_harness.Progress(args.total_timesteps, start, args.print_every, estimate_after=15.0,
+                                phase=f"random warm-up to step {args.learning_starts:,}", phase_until=args.learning_starts,
+                                hint="; the paper's SimBa settings on a CPU: try `--arch mlp --total-timesteps "
+                                "100000` for a quick look" if slow else "")
+
+
+def save_checkpoint(path: str, full: bool, script: str, args, s: dict, L, obs_rms, rb, rng, env, obs) -> None:
+    """``best.pt`` (``full=False``: the policy) or ``last.pt`` (everything an exact resume needs)."""
+    import envs
+
+    c = {"script": script, "args": dataclasses.asdict(args), **s, "env_id": args.env, "env_options": env_options(args),
+         "obs_dim": obs_rms.mean.size, "act_dim": env.action_space.shape[0], "actor": L.actor.state_dict(),
+         "obs_rms": obs_rms.state_dict()}
+    if full:
+        c.update(L.state_dict(), resumable=True, buffer=rb.state_dict() if args.checkpoint_buffer else None,
+                 rng=run_harness.rng_state(L.device, warmup=rng), env_state=envs.env_state(env), obs=obs)
+    run_harness.save_atomic(c, path)
+
+
+def restore(ckpt: dict, L, obs_rms, rb, rng, env, s: dict):
+    """Put a fresh run's pieces into the state of ``ckpt`` (a full ``last.pt``); returns (env, obs, s)."""
+    import envs
+
+    L.load_state_dict(ckpt)
+    obs_rms.load_state_dict(ckpt["obs_rms"])
+    if ckpt.get("buffer") is None:
+        print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
+    else:
+        rb.load_state_dict(ckpt["buffer"])
+    st = ckpt["rng"] if "py_random" not in ckpt else run_harness.legacy_rng_state(  # written before run_harness
+        ckpt, "py_random", "np_random", "torch_rng", "cuda_rng", warmup="rng")
+    run_harness.set_rng_state(st, L.device, warmup=rng)
+    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], {k: ckpt.get(k, v) for k, v in s.items()}
