@@ -22,9 +22,10 @@ there; nothing is redefined here). What runs where:
   constants (``dof_invweight0``, ``body_invweight0``, ``body_subtreemass``) exactly as the C
   backends' ``mj_setConst`` does, in batched torch (:class:`InertiaConstants`).
 
-**The difference from the C backends (the one place it is documented):** ``reset``, ``step``,
-``final_obs``, ``info`` values (``reset`` returns ``(obs, info)`` as on the C backends), ``amp_obs()``, ``base_pos()``, ``base_lin_vel()`` and
-``commands`` are **torch tensors on the env's device** (float32; booleans for the flags; int64
+**The difference from the C backends (the one place it is documented):** the values ``reset``
+(``(obs, info)``, as on the C backends) and ``step`` return, ``info`` (``final_obs`` included),
+``amp_obs()``, ``base_pos()``, ``base_lin_vel()`` and ``commands`` are **torch tensors on the
+env's device** (float32; booleans for the flags; int64
 episode lengths) instead of numpy arrays; ``step`` takes a tensor (or anything
 ``torch.as_tensor`` accepts). The physics runs in float32 (MuJoCo Warp's precision) instead of
 float64. Random draws come from one ``torch.Generator`` on the device (seeded with ``seed``)
