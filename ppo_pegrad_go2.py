@@ -72,6 +72,10 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """torch CPU threads (0: leave torch's default)"""
     env_threads: Optional[int] = None
     """simulator threads (mujoco.rollout; default min(cpu count, num_envs))"""
+    env_backend: Literal["rollout", "loop", "warp"] = "rollout"
+    """simulator backend: rollout, loop (C MuJoCo on the CPU, numpy) or warp (MuJoCo Warp on --device: the rollout stays on the device)"""
+    device: Optional[Literal["cuda", "cpu"]] = None
+    """torch device of the networks and of the warp backend (default: cuda if available and --cuda)"""
     # ---- environment ------------------------------------------------------------------------
     energy: Literal[ENERGY_MODES] = "abs_torque"
     """energy objective: abs_torque (sum |tau|, the paper's; = abs_actuator_force on the Go2, gear 1) or mech_power (sum |tau * qd|)"""
@@ -418,7 +422,11 @@ def parse_args(argv=None) -> Args:
 
 def env_options(args: Args) -> dict:
     """The training env's ``envs.make_env("go2-saw", **options)`` kwargs (evaluations: EVAL_OPTIONS)."""
-    return {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
+    opts = {"domain_randomization": args.domain_randomization, "obs_noise": args.obs_noise}
+    if args.env_backend == "warp":  # the model variant of the warp backend; evaluations use it too
+        from envs.go2 import GPU_MODEL_OPTIONS
+        opts["model_options"] = dict(GPU_MODEL_OPTIONS)
+    return opts
 
 
 def load_policy(ckpt: dict, device="cpu"):
@@ -439,7 +447,8 @@ def load_policy(ckpt: dict, device="cpu"):
 
 def torque_term(info, venv) -> np.ndarray:
     """-dt ||tau||^2 at weight 1 (the env reports the torque term at the paper's -0.0002)."""
-    return -float(venv.reward_dt_scale) * np.asarray(info["torque_sq"], dtype=np.float64)
+    x = info["torque_sq"]  # the warp backend's tensors stay on their device
+    return -float(venv.reward_dt_scale) * (x.double() if torch.is_tensor(x) else np.asarray(x, dtype=np.float64))
 
 
 class Learner:
@@ -486,10 +495,18 @@ class Rollout:
 
 def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, global_step: int, progress):
     """``num_steps`` steps of every env with the stochastic policy into ``buf``.
-    Returns (obs, amp_prev, V(last obs), episode statistics of the episodes that ended)."""
-    dev, eps = buf.obs.device, {"r": [], "l": [], "e": [], "physics_resets": 0}
+    Returns (obs, amp_prev, V(last obs), episode statistics of the episodes that ended).
+
+    Env outputs go through ``dev`` (a no-op for the warp backend's tensors, which stay on the device);
+    ``final_obs`` bootstrapping uses ``torch.where`` and the episode statistics are gathered on the
+    device and read once per rollout, so the warp backend's rollout makes no host copy per step."""
+    dev_, on_device = buf.obs.device, args.env_backend == "warp"
+
+    def dev(x, dtype=torch.float32):
+        return torch.as_tensor(x, dtype=dtype, device=dev_)
+    ended, unstable = [], torch.zeros((), dtype=torch.int64, device=dev_)
     for t in range(args.num_steps):
-        raw = torch.as_tensor(obs, dtype=torch.float32, device=dev)
+        raw = dev(obs)
         L.obs_rms.update(raw)
         o = L.obs_rms(raw)
         with torch.no_grad():
@@ -497,29 +514,32 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
             a = d.sample()
             buf.logp[t], buf.val[t] = d.log_prob(a).sum(-1), L.critics(o)
         buf.obs[t], buf.act[t] = o, a
-        obs, rew, term, trunc, info = venv.step(a.cpu().numpy())
-        buf.amp_s[t] = torch.as_tensor(amp_prev, device=dev)
-        buf.amp_s2[t] = torch.as_tensor(np.asarray(info["amp_obs"], dtype=np.float32), device=dev)
-        amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
-        buf.task[t] = torch.as_tensor(rew, dtype=torch.float32, device=dev)
-        buf.energy[t] = torch.as_tensor(info["energy"], dtype=torch.float32, device=dev)
+        obs, rew, term, trunc, info = venv.step(a if on_device else a.cpu().numpy())
+        buf.amp_s[t] = amp_prev
+        buf.amp_s2[t] = dev(info["amp_obs"])
+        amp_prev = dev(venv.amp_obs())
+        buf.task[t] = dev(rew)
+        buf.energy[t] = dev(info["energy"])
         if args.method == "penalty":
-            buf.torque[t] = torch.as_tensor(torque_term(info, venv), dtype=torch.float32, device=dev)
-        buf.term[t], buf.trunc[t] = torch.as_tensor(term, device=dev), torch.as_tensor(trunc, device=dev)
-        done = np.asarray(term) | np.asarray(trunc)
-        if done.any():  # truncation bootstraps from the old episode's last observation
-            fo = torch.as_tensor(info["final_obs"][done], dtype=torch.float32, device=dev)
-            with torch.no_grad():
-                buf.final_val[t, torch.as_tensor(done, device=dev)] = L.critics(L.obs_rms(fo))
-        msk = np.asarray(info["_episode"])
-        for k in ("r", "l", "e"):
-            eps[k] += list(np.asarray(info["episode"][k])[msk])
-        eps["physics_resets"] += int(np.sum(info["physics_unstable"]))
+            buf.torque[t] = dev(torque_term(info, venv))
+        buf.term[t], buf.trunc[t] = dev(term, torch.bool), dev(trunc, torch.bool)
+        done = buf.term[t] | buf.trunc[t]
+        fo = dev(info["final_obs"])  # truncation bootstraps from the old episode's last observation
+        with torch.no_grad():
+            buf.final_val[t] = torch.where(done[:, None], L.critics(L.obs_rms(fo)), 0.0)
+        ended.append(torch.stack([dev(info["_episode"], torch.float64)] +
+                                 [dev(info["episode"][k], torch.float64) for k in ("r", "l", "e")], -1))
+        unstable += dev(info["physics_unstable"], torch.bool).sum()
         global_step += args.num_envs
-        progress.update(global_step, **({"return": float(np.mean(eps["r"])), "energy": float(
-            np.sum(eps["e"]) / max(np.sum(eps["l"]), 1))} if eps["r"] else {}))
+        progress.update(global_step)
+    ep = torch.cat(ended)  # one host copy per rollout
+    ep = ep[ep[:, 0] > 0].cpu().numpy()
+    eps = {"r": list(ep[:, 1]), "l": list(ep[:, 2]), "e": list(ep[:, 3]), "physics_resets": int(unstable.item())}
+    if eps["r"]:
+        progress.update(global_step, **{"return": float(np.mean(eps["r"])),
+                                        "energy": float(np.sum(eps["e"]) / max(np.sum(eps["l"]), 1))})
     with torch.no_grad():
-        last_v = L.critics(L.obs_rms(torch.as_tensor(obs, dtype=torch.float32, device=dev)))
+        last_v = L.critics(L.obs_rms(dev(obs)))
     return obs, amp_prev, last_v, eps
 
 
@@ -641,9 +661,10 @@ def main(args: Args) -> str:
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
     run_harness.seed_everything(args.seed, args.torch_deterministic)
-    device = run_harness.pick_device(args.cuda)
-    venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, num_threads=args.env_threads,
-                     **env_options(args))
+    device = torch.device(args.device) if args.device else run_harness.pick_device(args.cuda)
+    on_device = args.env_backend == "warp"  # the warp backend takes and returns tensors on `device`
+    venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, backend=args.env_backend,
+                     **({"device": str(device)} if on_device else {"num_threads": args.env_threads}), **env_options(args))
     reward_dt = float(venv.reward_dt_scale)  # the style reward is scaled like every env reward term
     demos = load_demos(args.demo_path)
     demo_rng, shuffle_rng = np.random.default_rng(args.seed + 12345), np.random.default_rng(args.seed + 54321)
@@ -656,11 +677,12 @@ def main(args: Args) -> str:
     s = {"global_step": 0, "iteration": 0, "last_eval_step": 0, "best_return": -float("inf"),
          "totals": {"skipped_updates": 0, "physics_resets": 0}}
     next_obs, _ = venv.reset()
-    amp_prev = np.asarray(venv.amp_obs(), dtype=np.float32)
+    amp_prev = torch.as_tensor(venv.amp_obs(), dtype=torch.float32, device=device)
     if ckpt is not None:
         L.load_state_dict(ckpt)
         s = {k: ckpt.get(k, v) for k, v in s.items()}
         venv, next_obs, amp_prev = envs.restore_env(venv, ckpt["env_state"]), ckpt["next_obs"], ckpt["amp_prev"]
+        amp_prev = torch.as_tensor(amp_prev, dtype=torch.float32, device=device)
         run_harness.set_rng_state(ckpt["rng"] if "py_rng" not in ckpt else run_harness.legacy_rng_state(  # older
             ckpt, "py_rng", "np_rng", "torch_rng", "cuda_rng", demo="demo_rng", shuffle="shuffle_rng"), device,
             demo=demo_rng, shuffle=shuffle_rng)
@@ -680,7 +702,9 @@ def main(args: Args) -> str:
 
     def run_eval(step: int, carry) -> None:
         pol = load_policy({"args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim, **L.state_dict()}, device)
-        m = run_protocols(pol, ProtocolConfig.of(asdict(args), args.eval_episodes, args.energy), seed=args.seed + 1000)
+        cfg = ProtocolConfig.of(asdict(args), args.eval_episodes, args.energy)
+        cfg.model_options = env_options(args).get("model_options")  # the dynamics the policy was trained in
+        m = run_protocols(pol, cfg, seed=args.seed + 1000)
         progress.write(format_protocols(m, step))
         for k in ("return", "energy", "energy_per_step", "length", *(k for k in m if "/" in k)):
             writer.add_scalar(f"eval/{k}", m[k], step)

@@ -22,6 +22,7 @@ A robot that falls (its episode ends) is marked failed and no longer measured. U
 from __future__ import annotations
 
 import math
+from typing import Optional
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -54,6 +55,7 @@ class ProtocolFlags:
 class ProtocolConfig(ProtocolFlags):
     robots: int = 8
     energy: str = "abs_torque"
+    model_options: Optional[dict] = None  # envs.go2.load_model options (e.g. the warp backend's GPU variant)
 
     @classmethod
     def of(cls, settings: dict, robots: int, energy: str) -> "ProtocolConfig":
@@ -63,7 +65,8 @@ class ProtocolConfig(ProtocolFlags):
 
 
 def eval_env(cfg: ProtocolConfig, seed: int, command) -> Go2VecEnv:
-    return Go2VecEnv(num_envs=cfg.robots, seed=seed, energy=cfg.energy, fixed_command=command, **EVAL_OPTIONS)
+    return Go2VecEnv(num_envs=cfg.robots, seed=seed, energy=cfg.energy, fixed_command=command,
+                     model_options=cfg.model_options, **EVAL_OPTIONS)
 
 
 def standing(policy, cfg: ProtocolConfig, seed: int) -> dict:

@@ -272,6 +272,7 @@ def go2_protocols(policy, ckpt: dict, args) -> dict:
     from envs.go2_protocols import ProtocolConfig, run_protocols
 
     cfg = ProtocolConfig.of(ckpt["args"], robots=args.episodes, energy=ckpt["args"].get("energy", "abs_torque"))
+    cfg.model_options = ckpt.get("env_options", {}).get("model_options")  # the model the policy was trained in
     return run_protocols(policy, cfg, args.seed)
 
 

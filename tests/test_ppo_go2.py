@@ -357,3 +357,36 @@ def test_bad_cli_one_line_no_traceback(argv):
     lines = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), p.stdout + p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_warp_backend_run_writes_the_same_scalars(tmp_path):
+    """A tiny run on the MuJoCo Warp backend (Warp's cpu device) logs the same scalar tags at the
+    same steps as the C backend, all finite, and resumes from its own checkpoint."""
+    try:
+        from envs.go2 import Go2VecEnv
+        import torch as _t
+        v = Go2VecEnv(num_envs=1, seed=0, backend="warp", device="cpu")
+        v.reset()
+        v.step(_t.zeros(1, 12))
+    except Exception as e:  # noqa: BLE001
+        pytest.skip(f"MuJoCo Warp cannot run on this machine: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+    c, w = str(tmp_path / "c"), str(tmp_path / "w")
+    evals = ["--eval-every", "128", "--eval-episodes", "1", "--stand-burnin-s", "0.1", "--stand-seconds", "0.3",
+             "--walk-distance", "0.05", "--walk-startup-s", "0.1", "--walk-slowdown-s", "0.1"]
+    common = TINY + ["--method", "pegrad", "--total-timesteps", "128", "--checkpoint-every", "64"] + evals
+    run(common + ["--run-dir", c])
+    run(common + ["--run-dir", w, "--env-backend", "warp", "--device", "cpu"])
+    sc, sw = scalars(c), scalars(w)
+    assert set(sw) == set(sc) and len(sw) > 20 and ("eval/walk/success", 128) in sw
+    assert all(math.isfinite(v) for v in sw.values())
+    ck = torch.load(os.path.join(w, "checkpoints", "last.pt"), weights_only=False)
+    env_st = ck["env_state"].get("env", ck["env_state"])  # envs.env_state may wrap the env's own state
+    assert ck["args"]["env_backend"] == "warp" and env_st["backend"] == "warp"
+    # evaluation (C backend) uses the model variant the policy was trained in; evaluate.py rebuilds it
+    import envs
+    from envs.go2 import GPU_MODEL_OPTIONS
+    assert ck["env_options"]["model_options"] == GPU_MODEL_OPTIONS
+    e = envs.make_env(ck["env_id"], seed=0, energy=ck["args"]["energy"], **ck["env_options"])
+    assert e.unwrapped.sim.model(0).opt.iterations == GPU_MODEL_OPTIONS["iterations"]
+    run(["--resume", w, "--total-timesteps", "192"])
+    assert ("losses/disc_loss", 192) in scalars(w)
