@@ -611,10 +611,11 @@ def test_warp_matches_rollout_backend(warp_backend, device):
 
     Tolerances (float32): MuJoCo Warp integrates in float32 (eps 6e-8) with solver tolerance 1e-6,
     the C backend in float64 with 1e-8; over 200 substeps of contact dynamics the state differs by
-    ~1e-5 (qpos 1.7e-5, observed). Bounds are ~5x the observed maxima: observations 1e-4 (O(1)
-    entries), reward and each reward term 5e-6 (terms are O(0.03) after x dt), energies 1e-4
-    relative, AMP frames 2e-3 (joint velocities up to ~20 rad/s: 1e-4 relative); the discrete
-    outcomes (terminated, truncated, _episode, episode length) exactly."""
+    ~1e-5 (qpos 1.2e-5 observed). Bounds are 5-10x the maxima observed here: observations 1e-4
+    (observed 1.2e-5; O(1) entries), reward and each reward term 5e-6 (5.9e-7; terms are O(0.03)
+    after x dt), sum|tau| and sum tau^2 1e-4 relative (2.0e-5), sum|tau qd| 3e-4 relative (6.1e-5:
+    it also carries qd's error), AMP frames 2e-3 (2.3e-4; joint velocities up to ~20 rad/s); the
+    discrete outcomes (terminated, truncated, _episode, episode length) exactly."""
     import torch
     n, seed = 4, 3
     c = go2.Go2VecEnv(num_envs=n, seed=seed, backend="rollout", num_threads=1, model_options=go2.GPU_MODEL_OPTIONS)
@@ -655,7 +656,7 @@ def test_warp_matches_rollout_backend(warp_backend, device):
         for k, v in ic["reward_terms"].items():
             np.testing.assert_allclose(np_(iw["reward_terms"][k]), v, atol=5e-6, err_msg=k)
         for k in ("energy", "energy_abs_torque", "energy_abs_actuator_force", "energy_mech_power", "torque_sq"):
-            np.testing.assert_allclose(np_(iw[k]), ic[k], rtol=1e-4, err_msg=k)
+            np.testing.assert_allclose(np_(iw[k]), ic[k], rtol=3e-4 if k == "energy_mech_power" else 1e-4, err_msg=k)
         np.testing.assert_allclose(np_(iw["amp_obs"]), ic["amp_obs"], atol=2e-3)
         np.testing.assert_array_equal(np_(tew), tec)
         np.testing.assert_array_equal(np_(trw), trc)
