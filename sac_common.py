@@ -18,40 +18,201 @@ import run_harness
 
 
 class ObsNormalizer:
-    """Running mean/variance (parallel Welford, count starts at 1e-4); ``(x - mean) / sqrt(var + 1e-8)``."""
+    """Running mean/variance (parallel Welford, count starts at 1e-4); ``(x - mean) / sqrt(var + 1e-8)``.
 
-    def __init__(self, dim: int, enabled: bool = True):
-        self.enabled = enabled
-        self.mean = np.zeros(dim)
-        self.var = np.ones(dim)
-        self.count = 1e-4
+    The statistics live on ``device`` (float64) and are updated there with tensor ops, no host
+    round trip; :meth:`torch_stats` returns float32 ``(mean, 1/std)`` tensors that every update
+    rewrites in place (the same tensors all run long, so a captured step reads the current
+    values). The count is a host float (it only grows by the batch size). The checkpoint
+    format (numpy arrays, a float count) is the one the scripts always wrote.
+    """
 
-    def update(self, x: np.ndarray) -> None:
+    def __init__(self, dim: int, enabled: bool = True, device="cpu"):
+        self.enabled, self.device = enabled, torch.device(device)
+        f = dict(dtype=torch.float64, device=self.device)
+        self._mean, self._var, self.count = torch.zeros(dim, **f), torch.ones(dim, **f), 1e-4
+        self._stats = (torch.zeros(dim, device=self.device), torch.ones(dim, device=self.device))
+        self._refresh()
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self._mean.cpu().numpy()
+
+    @property
+    def var(self) -> np.ndarray:
+        return self._var.cpu().numpy()
+
+    def _refresh(self) -> None:
+        self._stats[0].copy_(self._mean)
+        self._stats[1].copy_((self._var + 1e-8).rsqrt())
+
+    def update(self, x) -> None:
         if not self.enabled:
             return
-        x = np.asarray(x, np.float64).reshape(-1, self.mean.size)
-        b_mean, b_var, b = x.mean(0), x.var(0), x.shape[0]
-        delta, tot = b_mean - self.mean, self.count + b
-        self.mean = self.mean + delta * b / tot
-        self.var = (self.var * self.count + b_var * b + delta**2 * self.count * b / tot) / tot
+        x = torch.as_tensor(x, device=self.device).to(torch.float64).reshape(-1, self._mean.numel())
+        b = x.shape[0]
+        b_mean = x.mean(0)
+        b_var = x.var(0, correction=0) if b > 1 else torch.zeros_like(b_mean)
+        delta, tot = b_mean - self._mean, self.count + b
+        self._var.mul_(self.count).add_(b_var * b + delta.square() * (self.count * b / tot)).div_(tot)
+        self._mean.add_(delta * (b / tot))
         self.count = tot
+        self._refresh()
 
-    def torch_stats(self, device):
+    def torch_stats(self, device=None):
         if not self.enabled:
             return None
-        inv = 1.0 / np.sqrt(self.var + 1e-8)
-        return (torch.as_tensor(self.mean, dtype=torch.float32, device=device),
-                torch.as_tensor(inv, dtype=torch.float32, device=device))
+        if device is not None and torch.device(device) != self.device:
+            return tuple(t.to(device) for t in self._stats)
+        return self._stats
 
     def state_dict(self):
         return {"mean": self.mean, "var": self.var, "count": self.count, "enabled": self.enabled}
 
     def load_state_dict(self, d):
-        self.mean, self.var, self.count, self.enabled = d["mean"], d["var"], d["count"], d["enabled"]
+        self._mean.copy_(torch.as_tensor(np.asarray(d["mean"], np.float64)))
+        self._var.copy_(torch.as_tensor(np.asarray(d["var"], np.float64)))
+        self.count, self.enabled = float(d["count"]), d["enabled"]
+        self._refresh()
+
+
+class ReplayBuffer:
+    """Uniform replay of raw observations (normalised at update time with current statistics).
+
+    One ``(capacity, 2 obs + act + 3)`` tensor on the device, a row per transition ``[obs,
+    next_obs, act, rew, energy, term]``: :meth:`add` writes a row with one copy (from the
+    :class:`Stager`'s device buffer), :meth:`sample` gathers rows with one index. The size the
+    sampler reads is a 0-d device tensor, so sampling has fixed shapes and no Python int that
+    changes (a captured step samples from the buffer as it fills). The checkpoint format is the
+    scripts' old per-key one, so old checkpoints still load.
+    """
+
+    KEYS = ("obs", "next_obs", "act", "rew", "energy", "term")
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
+        self.capacity, self.device, self.pos, self.size = capacity, torch.device(device), 0, 0
+        widths = (obs_dim, obs_dim, act_dim, 1, 1, 1)
+        starts = np.cumsum((0,) + widths[:-1]).tolist()
+        self.slices = dict(zip(self.KEYS, (slice(a, a + w) for a, w in zip(starts, widths))))
+        self.width = sum(widths)
+        self.data = torch.empty(capacity, self.width, dtype=torch.float32, device=device)  # touched as it fills (CPU)
+        self.size_t = torch.zeros((), dtype=torch.float64, device=device)
+
+    def __getattr__(self, k):  # rb.obs, rb.energy, ...: views of the columns (the old attributes)
+        if k in ReplayBuffer.KEYS:
+            col = self.data[:, self.slices[k]]
+            return col if k in ("obs", "next_obs", "act") else col[:, 0]
+        raise AttributeError(k)
+
+    def add_row(self, row: torch.Tensor) -> None:
+        """``row`` (width,), on the device: ``[obs, next_obs, act, rew, energy, term]``."""
+        self.data[self.pos].copy_(row, non_blocking=True)
+        self.pos = (self.pos + 1) % self.capacity
+        if self.size < self.capacity:
+            self.size += 1
+            self.size_t.add_(1.0)  # a kernel, not a host -> device copy
+
+    def add(self, obs, next_obs, act, rew, energy, term) -> None:
+        row = torch.cat([torch.as_tensor(np.asarray(v, np.float32)).reshape(-1)
+                         for v in (obs, next_obs, act, rew, energy, term)])
+        self.add_row(row.to(self.device))
+
+    def sample(self, n: int) -> dict:
+        """``n`` uniform rows of the filled part (float64 uniforms: no bias at a million rows)."""
+        idx = (torch.rand(n, dtype=torch.float64, device=self.device) * self.size_t).long()
+        rows = self.data[idx.clamp_(max=self.capacity - 1)]
+        return {k: rows[:, sl] if k in ("obs", "next_obs", "act") else rows[:, sl.start] for k, sl in self.slices.items()}
+
+    def state_dict(self):
+        return {"pos": self.pos, "size": self.size, **{k: getattr(self, k)[:self.size].cpu().clone() for k in self.KEYS}}
+
+    def load_state_dict(self, d):
+        for k in self.KEYS:
+            v = d[k].to(self.device, torch.float32)
+            self.data[:d["size"], self.slices[k]] = v.reshape(d["size"], -1)
+        self.pos, self.size = d["pos"], d["size"]
+        self.size_t.fill_(float(self.size))
+
+
+class Stager:
+    """The loop's host <-> device traffic: ONE pinned staging buffer per env step for the
+    transition (plus the observation to act on next) and one copy back for the action.
+
+    ``put(obs, next_obs, act, rew, energy, term, obs_next_step)`` fills the host buffer and
+    sends it with one (asynchronous, on CUDA) copy; :attr:`row` is then the replay row on the
+    device and :attr:`obs` the observation to act on. On a CPU the host buffer is the device
+    buffer (no copy at all). Before the host buffer is refilled, the previous copy is waited
+    for (an event, not a device-wide sync).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, device):
+        self.device, cuda = torch.device(device), torch.device(device).type == "cuda"
+        self.width = 2 * obs_dim + act_dim + 3
+        self.host = torch.zeros(self.width + obs_dim, pin_memory=cuda)
+        self.np = self.host.numpy()
+        self.dev = torch.empty_like(self.host, device=self.device) if cuda else self.host
+        self.act_host = torch.zeros(act_dim, pin_memory=cuda)
+        self.event = torch.cuda.Event() if cuda else None
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+
+    def _send(self) -> None:
+        if self.event is not None:
+            self.dev.copy_(self.host, non_blocking=True)
+            self.event.record()
+
+    def _wait(self) -> None:
+        if self.event is not None:
+            self.event.synchronize()
+
+    def put_obs(self, obs) -> None:
+        """Only the observation to act on (the first one, after a reset or a resume)."""
+        self._wait()
+        self.np[self.width:] = obs
+        self._send()
+
+    def put(self, obs, next_obs, act, rew, energy, term, obs_next_step) -> None:
+        self._wait()
+        o, a, n = self.obs_dim, self.act_dim, self.np
+        n[:o], n[o:2 * o], n[2 * o:2 * o + a] = obs, next_obs, act
+        n[2 * o + a:self.width] = (rew, energy, term)
+        n[self.width:] = obs_next_step
+        self._send()
+
+    @property
+    def row(self) -> torch.Tensor:
+        return self.dev[:self.width]
+
+    @property
+    def obs(self) -> torch.Tensor:
+        return self.dev[self.width:]
+
+    def action(self, a: torch.Tensor) -> np.ndarray:
+        """The one copy back per step (device -> pinned host); a numpy view of the host buffer."""
+        self.act_host.copy_(a.reshape(-1))
+        return self.act_host.numpy().copy()
 
 
 def normalize(x: torch.Tensor, stats):
     return x if stats is None else (x - stats[0]) * stats[1]
+
+
+def env_step(env, action: np.ndarray, obs, stager: Stager, rb: ReplayBuffer, writer, progress, s: dict,
+             global_step: int):
+    """One env step of the loop: step, log a finished episode, reset, stage the transition (one
+    host -> device copy), add it to the buffer. Returns the observation to act on next (numpy;
+    :attr:`Stager.obs` holds it on the device)."""
+    next_obs, reward, terminated, truncated, info = env.step(action)
+    s["physics_resets"] += int(bool(info.get("physics_unstable", False)))
+    if "episode" in info:
+        ep = info["episode"]
+        for tag, key in (("episodic_return", "r"), ("episodic_length", "l"), ("episodic_energy", "e"),
+                         ("episodic_energy_per_step", "e_mean")):
+            writer.add_scalar(f"charts/{tag}", ep[key], global_step)
+        progress.latest.update({"return": ep["r"], "energy": ep["e_mean"]})
+    new_obs = env.reset()[0] if terminated or truncated else next_obs
+    stager.put(obs, next_obs, action, reward, info["energy"], float(terminated), new_obs)
+    rb.add_row(stager.row)
+    return new_obs
 
 
 def load_policy(ckpt: dict, args_cls, actor_cls, device="cpu"):
@@ -61,9 +222,9 @@ def load_policy(ckpt: dict, args_cls, actor_cls, device="cpu"):
     actor = actor_cls(ckpt["obs_dim"], ckpt["act_dim"], args).to(device)
     actor.load_state_dict(ckpt["actor"])
     actor.eval()
-    norm = ObsNormalizer(ckpt["obs_dim"])
+    norm = ObsNormalizer(ckpt["obs_dim"], device=device)
     norm.load_state_dict(ckpt["obs_rms"])
-    stats = norm.torch_stats(device)
+    stats = norm.torch_stats()
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:

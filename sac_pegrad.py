@@ -48,7 +48,7 @@ import torch.nn.functional as F
 import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
-from sac_common import (ObsNormalizer, adam_moments, adam_precond, adam_step, assign_flat_grad,  # noqa: F401
+from sac_common import (ObsNormalizer, ReplayBuffer, adam_moments, adam_precond, adam_step, assign_flat_grad,  # noqa: F401
                         log_scalars, make_env, normalize, step_diagnostics)
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
@@ -287,41 +287,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-class ReplayBuffer:
-    """Uniform replay of raw observations (normalised at update time with current statistics)."""
-
-    KEYS = ("obs", "next_obs", "act", "rew", "energy", "term")
-
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
-        self.capacity, self.device, self.pos, self.size = capacity, device, 0, 0
-        f = dict(dtype=torch.float32, device=device)
-        self.obs = torch.empty(capacity, obs_dim, **f)
-        self.next_obs = torch.empty(capacity, obs_dim, **f)
-        self.act = torch.empty(capacity, act_dim, **f)
-        self.rew, self.energy, self.term = (torch.empty(capacity, **f) for _ in range(3))
-
-    def add(self, obs, next_obs, act, rew, energy, term):
-        i = self.pos
-        self.obs[i] = torch.as_tensor(obs)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.act[i] = torch.as_tensor(act)
-        self.rew[i], self.energy[i], self.term[i] = float(rew), float(energy), float(term)
-        self.pos = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
-
-    def sample(self, n: int) -> dict:
-        idx = torch.randint(0, self.size, (n,), device=self.device)
-        return {k: getattr(self, k)[idx] for k in self.KEYS}
-
-    def state_dict(self):
-        return {"pos": self.pos, "size": self.size, **{k: getattr(self, k)[:self.size].cpu().clone() for k in self.KEYS}}
-
-    def load_state_dict(self, d):
-        for k in self.KEYS:
-            getattr(self, k)[:d["size"]] = d[k].to(self.device)
-        self.pos, self.size = d["pos"], d["size"]
-
-
 def load_policy(ckpt: dict, device="cpu"):
     """Deterministic policy ``obs (N, obs_dim) -> action (N, act_dim)`` from a checkpoint dict."""
     return sac_common.load_policy(ckpt, Args, Actor, device)
@@ -394,9 +359,20 @@ class Learner:
         self.log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
                                       requires_grad=True)
         self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+        self.q_params, self.target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
+        # 0-d device tensors updated in place: a captured step reads the current values
+        self.alpha_t = torch.zeros((), device=device)
+        self.energy_scale = torch.ones((), device=device)  # s, set once when learning starts
+        self.refresh_alpha()
+
+    def refresh_alpha(self) -> None:
+        if self.args.autotune:
+            torch.exp(self.log_alpha.detach()[0], out=self.alpha_t)
+        else:
+            self.alpha_t.fill_(self.args.alpha)
 
     def alpha(self) -> float:
-        return float(self.log_alpha.detach().exp()) if self.args.autotune else self.args.alpha
+        return float(self.alpha_t)
 
     def state_dict(self) -> dict:
         return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone()}
@@ -405,11 +381,12 @@ class Learner:
         for k in self.PARTS:
             getattr(self, k).load_state_dict(c[k])
         self.log_alpha.data.copy_(c["log_alpha"])
+        self.refresh_alpha()
 
 
-def update_critics(L: Learner, data: dict, stats, energy_scale: float) -> dict:
+def update_critics(L: Learner, data: dict, stats) -> dict:
     """One TD step of the four critics on the batch; returns the logged values."""
-    args, alpha = L.args, L.alpha()
+    args, alpha, energy_scale = L.args, L.alpha_t, L.energy_scale
     n_obs, n_next = normalize(data["obs"], stats), normalize(data["next_obs"], stats)
     with torch.no_grad():
         next_a, next_logp = L.actor.sample(n_next)
@@ -430,12 +407,12 @@ def update_critics(L: Learner, data: dict, stats, energy_scale: float) -> dict:
             "skipped": int(skipped)}
 
 
-def update_actor(L: Learner, data: dict, stats, energy_scale: float, diagnose: bool) -> dict:
+def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     """PEGrad: g_R and g_E from one forward pass, projected, handed to Adam; then alpha (--autotune)."""
     args, n_obs = L.args, normalize(data["obs"], stats)
     parts = {} if diagnose else None
     # ALGO LOGIC: the two actor gradients, Algorithm 1's projection, the step
-    g_r, g_e, loss_r, loss_e, logp = actor_gradients(L.actor, L.qf, n_obs, L.alpha(), energy_scale, L.actor_params,
+    g_r, g_e, loss_r, loss_e, logp = actor_gradients(L.actor, L.qf, n_obs, L.alpha_t, L.energy_scale, L.actor_params,
                                                      args.energy_loss, args.energy_units, parts)
     precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
     update, st = pegrad_project(g_r, g_e, precond)
@@ -448,6 +425,7 @@ def update_actor(L: Learner, data: dict, stats, energy_scale: float, diagnose: b
         L.a_optimizer.zero_grad()
         alpha_loss.backward()
         skipped |= not run_harness.step_if_finite(L.a_optimizer, loss=alpha_loss)
+        L.refresh_alpha()
     tags = {"rescaled": "rescale_frac", "cos": "cos_gr_ge"}
     return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e, "skipped": int(skipped),
             **{f"pegrad/{tags.get(k, k)}": v for k, v in st.items()}}
@@ -461,7 +439,7 @@ def main(args: Args) -> None:
     env = make_env(args, seed=args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     L = Learner(args, obs_dim, act_dim, device)
-    obs_rms = ObsNormalizer(obs_dim, args.obs_norm)
+    obs_rms = ObsNormalizer(obs_dim, args.obs_norm, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
     s = {"global_step": 0, "energy_scale": None, "best_eval": -np.inf, "skipped_updates": 0, "physics_resets": 0}
@@ -471,6 +449,10 @@ def main(args: Args) -> None:
     writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
                                   s["global_step"], ckpt is not None, device)
     progress = sac_common.make_progress(args, s["global_step"], device)
+    stager, stats = sac_common.Stager(obs_dim, act_dim, device), obs_rms.torch_stats()
+    stager.put_obs(obs)
+    if s["energy_scale"] is not None:
+        L.energy_scale.fill_(s["energy_scale"])
 
     def checkpoint(path: str, full: bool, obs) -> None:  # the loop's state comes in as arguments
         sac_common.save_checkpoint(path, full, SCRIPT, args, s, L, obs_rms, rb, rng, env, obs)
@@ -479,39 +461,27 @@ def main(args: Args) -> None:
     if s["global_step"] >= args.learning_starts:
         progress.mark("learning")
     for global_step in range(s["global_step"], args.total_timesteps):
-        obs_rms.update(obs)
+        obs_rms.update(stager.obs)
         if global_step < args.learning_starts:
             action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         else:
             with torch.no_grad():
-                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), obs_rms.torch_stats(device))
-                action = L.actor.sample(x)[0][0].cpu().numpy()
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        s["physics_resets"] += int(bool(info.get("physics_unstable", False)))
-        if "episode" in info:
-            ep = info["episode"]
-            for tag, key in (("episodic_return", "r"), ("episodic_length", "l"), ("episodic_energy", "e"),
-                             ("episodic_energy_per_step", "e_mean")):
-                writer.add_scalar(f"charts/{tag}", ep[key], global_step)
-            progress.latest.update({"return": ep["r"], "energy": ep["e_mean"]})
-        rb.add(obs, next_obs, action, reward, info["energy"], terminated)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
+                action = stager.action(L.actor.sample(normalize(stager.obs.unsqueeze(0), stats))[0])
+        obs = sac_common.env_step(env, action, obs, stager, rb, writer, progress, s, global_step)
 
         # ALGO LOGIC: critic step every env step, delayed actor steps, target networks
         if global_step >= args.learning_starts:
             if s["energy_scale"] is None:
                 s["energy_scale"] = max(float(rb.energy[:rb.size].mean()), 1e-6)
+                L.energy_scale.fill_(s["energy_scale"])
                 progress.mark("learning")
-            stats = obs_rms.torch_stats(device)
             data = rb.sample(args.batch_size)
-            logs.update(update_critics(L, data, stats, s["energy_scale"]))
+            logs.update(update_critics(L, data, stats))
             s["skipped_updates"] += logs.pop("skipped")
             if global_step % args.policy_frequency == 0:
                 diagnose = bool(args.diag_every) and global_step % args.diag_every == 0
                 for _ in range(args.policy_frequency):
-                    out = update_actor(L, data, stats, s["energy_scale"], diagnose)
+                    out = update_actor(L, data, stats, diagnose)
                     s["skipped_updates"] += out.pop("skipped")
                     for k, v in out.items():
                         if k.startswith("pegrad/"):
@@ -520,8 +490,7 @@ def main(args: Args) -> None:
                             logs[k] = v
             if global_step % args.target_network_frequency == 0:
                 with torch.no_grad():
-                    for p, tp in zip(L.qf.parameters(), L.qf_target.parameters()):
-                        tp.lerp_(p, args.tau)
+                    torch._foreach_lerp_(L.target_params, L.q_params, args.tau)
             if global_step % args.log_every == 0:
                 sps = int((global_step + 1 - progress.start) / (time.time() - start_time))
                 log_scalars(writer, global_step, logs, diag, L, s, sps)
@@ -529,7 +498,7 @@ def main(args: Args) -> None:
         step = s["global_step"] = global_step + 1
         progress.update(step)
         if (args.eval_every and step % args.eval_every == 0) or step == args.total_timesteps:
-            ev = sac_common.evaluate(L.actor, obs_rms.torch_stats(device), args, device, make_env, L.qf, s["energy_scale"])
+            ev = sac_common.evaluate(L.actor, stats, args, device, make_env, L.qf, s["energy_scale"])
             for k, v in ev.items():
                 writer.add_scalar(f"eval/{k}", v, step)
             progress.write(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}")
