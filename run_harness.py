@@ -36,6 +36,7 @@ import torch
 MAY_CHANGE_ON_RESUME = (
     "total_timesteps", "eval_every", "eval_episodes", "log_every", "print_every", "checkpoint_every",
     "track", "wandb_project_name", "wandb_entity", "cuda", "num_threads", "env_threads", "export",
+    "compile", "cudagraphs",  # SAC: how the update steps run, not what they compute
 )
 _NEVER_STORED = ("resume", "run_dir")
 

@@ -97,12 +97,11 @@ class ReplayBuffer:
         self.width = sum(widths)
         self.data = torch.empty(capacity, self.width, dtype=torch.float32, device=device)  # touched as it fills (CPU)
         self.size_t = torch.zeros((), dtype=torch.float64, device=device)
+        self._batch = None
 
-    def __getattr__(self, k):  # rb.obs, rb.energy, ...: views of the columns (the old attributes)
-        if k in ReplayBuffer.KEYS:
-            col = self.data[:, self.slices[k]]
-            return col if k in ("obs", "next_obs", "act") else col[:, 0]
-        raise AttributeError(k)
+    def column(self, k: str) -> torch.Tensor:  # also as rb.obs, rb.energy, ... (the old attributes)
+        col = self.data[:, self.slices[k]]
+        return col if k in ("obs", "next_obs", "act") else col[:, 0]
 
     def add_row(self, row: torch.Tensor) -> None:
         """``row`` (width,), on the device: ``[obs, next_obs, act, rew, energy, term]``."""
@@ -117,10 +116,22 @@ class ReplayBuffer:
                          for v in (obs, next_obs, act, rew, energy, term)])
         self.add_row(row.to(self.device))
 
+    def reserve(self, n: int) -> None:
+        """Make the static batch :meth:`sample` fills (before a step is compiled or captured)."""
+        if self._batch is None or self._batch.shape[0] != n:
+            self._batch = torch.zeros(n, self.width, device=self.device)
+
     def sample(self, n: int) -> dict:
-        """``n`` uniform rows of the filled part (float64 uniforms: no bias at a million rows)."""
+        """``n`` uniform rows of the filled part (float64 uniforms: no bias at a million rows),
+        copied into the static batch (same tensors every call); returns :meth:`batch`."""
         idx = (torch.rand(n, dtype=torch.float64, device=self.device) * self.size_t).long()
-        rows = self.data[idx.clamp_(max=self.capacity - 1)]
+        self.reserve(n)
+        self._batch.copy_(self.data[idx.clamp_(max=self.capacity - 1)])
+        return self.batch()
+
+    def batch(self) -> dict:
+        """The last sampled batch, as views ``obs``, ``next_obs``, ``act`` (B, dim) and ``rew``, ``energy``, ``term`` (B,)."""
+        rows = self._batch
         return {k: rows[:, sl] if k in ("obs", "next_obs", "act") else rows[:, sl.start] for k, sl in self.slices.items()}
 
     def state_dict(self):
@@ -132,6 +143,10 @@ class ReplayBuffer:
             self.data[:d["size"], self.slices[k]] = v.reshape(d["size"], -1)
         self.pos, self.size = d["pos"], d["size"]
         self.size_t.fill_(float(self.size))
+
+
+for _k in ReplayBuffer.KEYS:
+    setattr(ReplayBuffer, _k, property(lambda self, k=_k: self.column(k)))
 
 
 class Stager:
@@ -344,6 +359,66 @@ def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tens
     return 1.0 / (v_hat.sqrt() + eps)
 
 
+def adam_init(opt: torch.optim.Adam) -> None:
+    """Adam's state made up front (zeros, step 0, all on the parameters' device), as its first
+    ``step()`` would make it: :func:`adam_apply` then only updates tensors in place (what a
+    captured step needs), and a state loaded from a checkpoint (step on the CPU) moves over."""
+    for g in opt.param_groups:
+        for p in g["params"]:
+            st = opt.state[p]
+            if not st:
+                st.update(step=torch.zeros((), device=p.device), exp_avg=torch.zeros_like(p),
+                          exp_avg_sq=torch.zeros_like(p))
+            else:
+                st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
+
+
+def all_finite(tensors, loss=None) -> torch.Tensor:
+    """0-d bool: every tensor (and ``loss``) finite. No host sync."""
+    ok = torch.isfinite(torch.stack(torch._foreach_norm(list(tensors))).sum())
+    return ok if loss is None else ok & torch.isfinite(loss).all()
+
+
+@torch.no_grad()
+def adam_apply(opt: torch.optim.Adam, params, grads, ok: torch.Tensor) -> None:
+    """``opt``'s Adam step (single group, no weight decay / amsgrad) for ``grads``, taken only
+    where ``ok`` (0-d bool): otherwise weights, moments and step count stay bit for bit (what
+    :func:`run_harness.step_if_finite` does, without its host sync: a NaN/inf loss or gradient
+    skips the step). Branch-free foreach ops on the state :func:`adam_init` made, so it traces
+    with ``torch.compile(fullgraph=True)`` and can be captured; the state is ``opt``'s own, so
+    its ``state_dict`` and :func:`adam_step` see every step. The arithmetic is Adam's
+    (``m = b1 m + (1 - b1) g``, ``v = b2 v + (1 - b2) g^2``, ``p -= lr m_hat / (sqrt(v_hat) +
+    eps)``), rounded in a different order than ``torch.optim.Adam`` (last-bit differences)."""
+    g = opt.param_groups[0]
+    (b1, b2), eps, lr = g["betas"], g["eps"], g["lr"]
+    st = [opt.state[p] for p in params]
+    m, v, steps = [s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st]
+    okf = ok.to(m[0].dtype)
+    grads = [torch.where(ok, x, torch.zeros_like(x)) for x in grads]
+    torch._foreach_add_(steps, okf)
+    t = steps[0].clamp_min(1.0)
+    w1, w2 = (1 - b1) * okf, (1 - b2) * okf
+    torch._foreach_mul_(m, 1 - w1)
+    torch._foreach_add_(m, torch._foreach_mul(grads, w1))
+    torch._foreach_mul_(v, 1 - w2)
+    torch._foreach_add_(v, torch._foreach_mul(torch._foreach_mul(grads, grads), w2))
+    denom = torch._foreach_sqrt(v)
+    torch._foreach_div_(denom, (1 - b2 ** t).sqrt())
+    torch._foreach_add_(denom, eps)
+    upd = torch._foreach_div(m, denom)
+    torch._foreach_mul_(upd, -lr * okf / (1 - b1 ** t))
+    torch._foreach_add_(params, upd)
+
+
+def unflatten(params, flat: torch.Tensor) -> list:
+    """Views of a flat vector shaped like ``params`` (no copy)."""
+    out, i = [], 0
+    for p in params:
+        out.append(flat[i:i + p.numel()].view_as(p))
+        i += p.numel()
+    return out
+
+
 def assign_flat_grad(params, flat: torch.Tensor) -> None:
     i = 0
     for p in params:
@@ -352,9 +427,82 @@ def assign_flat_grad(params, flat: torch.Tensor) -> None:
         i += n
 
 
+@dataclasses.dataclass
+class SacRunArgs(run_harness.RunArgs):
+    """The flags every SAC script shares beyond :class:`run_harness.RunArgs`: how the update steps run."""
+
+    compile: bool = False
+    """torch.compile the critic step and the actor step, each whole (losses, gradients, projection, Adam)"""
+    cudagraphs: bool = False
+    """CUDA only: capture the (compiled) steps in CUDA graphs and replay them. NOT YET RUN ON A GPU (written
+    blind, issue 12): check the losses against a run without it before relying on it"""
+
+
+def compile_step(fn, args):
+    """``fn`` (no arguments) as the run executes it: eager, ``torch.compile``d (``--compile``; one
+    graph, no breaks), and/or captured in a CUDA graph (``--cudagraphs``)."""
+    if args.compile:
+        torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
+        fn = torch.compile(fn, fullgraph=True)
+    return CudaGraphStep(fn) if args.cudagraphs else fn
+
+
+class CudaGraphStep:
+    """A step (no arguments, fixed shapes, no host syncs) captured once into a CUDA graph after
+    ``warmup`` eager calls on a side stream, then replayed. The outputs are the graph's static
+    tensors: each replay overwrites them (clone what must outlive the next call). Every call
+    performs one real update: the capturing call replays right after the capture.
+    NOT YET RUN ON A GPU (issue 12)."""
+
+    def __init__(self, fn, warmup: int = 3):
+        self.fn, self.warmup, self.graph, self.out, self.n = fn, warmup, None, None, 0
+
+    def __call__(self):
+        if self.graph is not None:
+            self.graph.replay()
+            return self.out
+        if self.n < self.warmup:
+            self.n += 1
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                out = self.fn()
+            torch.cuda.current_stream().wait_stream(side)
+            return out
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.out = self.fn()
+        self.graph.replay()
+        return self.out
+
+
+def make_steps(args, L, rb, stats, update_critics, update_actor):
+    """The loop's two steps, built once: ``critic_step()`` samples a batch (into the buffer's
+    static batch) and takes the critics' TD step; ``actor_step(diagnose)`` takes the actor's
+    (and alpha's) step on that same batch. Each runs as :func:`compile_step` says."""
+    import inspect
+
+    rb.reserve(args.batch_size)
+    has_diag = "diagnose" in inspect.signature(update_actor).parameters
+
+    def critic_step():
+        return update_critics(L, rb.sample(args.batch_size), stats)
+
+    def actor_step():
+        return update_actor(L, rb.batch(), stats, False) if has_diag else update_actor(L, rb.batch(), stats)
+
+    def actor_step_diag():
+        return update_actor(L, rb.batch(), stats, True)
+
+    critic, actor = compile_step(critic_step, args), compile_step(actor_step, args)
+    actor_diag = compile_step(actor_step_diag, args) if has_diag else None
+    return critic, lambda diagnose=False: actor_diag() if diagnose else actor()
+
+
 def log_scalars(writer, step: int, logs: dict, diag: dict, L, s: dict, sps: int) -> None:
     """The log-interval scalars: the latest losses, the projection's diagnostics averaged since the
     last interval, alpha, the energy scale, the fault counters and SPS."""
+    s["skipped_updates"] = int(L.skipped)  # the device counter (one sync per log interval)
     for k, v in logs.items():
         writer.add_scalar(k, float(v), step)
     for k, vs in diag.items():
@@ -386,6 +534,8 @@ def validate(args, non_negative=(), finite_non_negative=()) -> None:
         run_harness.fail("need --tau <= 1 and a finite --energy-weight")
     if args.autotune and args.alpha <= 0:
         run_harness.fail("--autotune starts from --alpha, which must then be > 0 (or pass --no-autotune)")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        run_harness.fail("--cudagraphs needs a CUDA GPU (none here, or --no-cuda); use --compile alone on a CPU")
     if args.small_control and not args.env.startswith("h1-"):
         run_harness.fail("--small-control applies to the h1-* tasks only")
 
@@ -415,6 +565,7 @@ def save_checkpoint(path: str, full: bool, script: str, args, s: dict, L, obs_rm
     """``best.pt`` (``full=False``: the policy) or ``last.pt`` (everything an exact resume needs)."""
     import envs
 
+    s["skipped_updates"] = int(L.skipped)
     c = {"script": script, "args": dataclasses.asdict(args), **s, "env_id": args.env, "env_options": env_options(args),
          "obs_dim": obs_rms.mean.size, "act_dim": env.action_space.shape[0], "actor": L.actor.state_dict(),
          "obs_rms": obs_rms.state_dict()}
@@ -437,4 +588,6 @@ def restore(ckpt: dict, L, obs_rms, rb, rng, env, s: dict):
     st = ckpt["rng"] if "py_random" not in ckpt else run_harness.legacy_rng_state(  # written before run_harness
         ckpt, "py_random", "np_random", "torch_rng", "cuda_rng", warmup="rng")
     run_harness.set_rng_state(st, L.device, warmup=rng)
-    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], {k: ckpt.get(k, v) for k, v in s.items()}
+    s = {k: ckpt.get(k, v) for k, v in s.items()}
+    L.skipped.fill_(s["skipped_updates"])
+    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], s

@@ -48,14 +48,14 @@ import torch.nn.functional as F
 import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
-from sac_common import (ObsNormalizer, ReplayBuffer, adam_moments, adam_precond, adam_step, assign_flat_grad,  # noqa: F401
-                        log_scalars, make_env, normalize, step_diagnostics)
+from sac_common import (ObsNormalizer, ReplayBuffer, adam_moments, adam_precond, adam_step,  # noqa: F401
+                        assign_flat_grad, log_scalars, make_env, normalize, step_diagnostics, unflatten)
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
 
 @dataclass
-class Args(run_harness.RunArgs):  # + seed, cuda, track (W&B), run_dir, resume, ...: run_harness.RunArgs
+class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...: run_harness.RunArgs, SacRunArgs
     exp_name: str = SCRIPT
     """the name of this experiment (part of the run directory name)"""
 
@@ -363,13 +363,14 @@ class Learner:
         # 0-d device tensors updated in place: a captured step reads the current values
         self.alpha_t = torch.zeros((), device=device)
         self.energy_scale = torch.ones((), device=device)  # s, set once when learning starts
+        self.skipped = torch.zeros((), dtype=torch.long, device=device)  # updates skipped for a NaN/inf
         self.refresh_alpha()
+        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
+            sac_common.adam_init(o)  # the state in place from the start (captured steps update it)
 
     def refresh_alpha(self) -> None:
-        if self.args.autotune:
-            torch.exp(self.log_alpha.detach()[0], out=self.alpha_t)
-        else:
-            self.alpha_t.fill_(self.args.alpha)
+        with torch.no_grad():
+            self.alpha_t.copy_(self.log_alpha[0].exp() if self.args.autotune else torch.full_like(self.alpha_t, self.args.alpha))
 
     def alpha(self) -> float:
         return float(self.alpha_t)
@@ -382,6 +383,8 @@ class Learner:
             getattr(self, k).load_state_dict(c[k])
         self.log_alpha.data.copy_(c["log_alpha"])
         self.refresh_alpha()
+        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
+            sac_common.adam_init(o)
 
 
 def update_critics(L: Learner, data: dict, stats) -> dict:
@@ -397,14 +400,14 @@ def update_critics(L: Learner, data: dict, stats) -> dict:
         targets = torch.stack([target_r, target_r, target_e, target_e])
     q = L.qf(n_obs, data["act"])
     per_member = ((q - targets) ** 2).mean(1)
-    L.q_optimizer.zero_grad(set_to_none=True)
     loss = per_member.sum()
-    loss.backward()
-    skipped = not run_harness.step_if_finite(L.q_optimizer, loss=loss)
+    grads = torch.autograd.grad(loss, L.q_params)
+    ok = sac_common.all_finite(grads, loss)  # a NaN/inf loss or gradient skips the step (no host sync)
+    sac_common.adam_apply(L.q_optimizer, L.q_params, grads, ok)
+    L.skipped.add_((~ok).long())
     q_vals = q.detach().mean(1)
     return {**{f"losses/{n}": per_member[i].detach() for i, n in enumerate(("qf1_loss", "qf2_loss", "qfe1_loss", "qfe2_loss"))},
-            "losses/qf_r_values": q_vals[:2].mean(), "losses/qf_e_values": energy_scale * q_vals[2:].mean(),
-            "skipped": int(skipped)}
+            "losses/qf_r_values": q_vals[:2].mean(), "losses/qf_e_values": energy_scale * q_vals[2:].mean()}
 
 
 def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
@@ -418,16 +421,19 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     update, st = pegrad_project(g_r, g_e, precond)
     if diagnose:
         st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts))
-    assign_flat_grad(L.actor_params, update)
-    skipped = not run_harness.step_if_finite(L.actor_optimizer, L.actor_params)
+    grads = unflatten(L.actor_params, update)
+    ok = sac_common.all_finite(grads)
+    sac_common.adam_apply(L.actor_optimizer, L.actor_params, grads, ok)
     if args.autotune:
         alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
-        L.a_optimizer.zero_grad()
-        alpha_loss.backward()
-        skipped |= not run_harness.step_if_finite(L.a_optimizer, loss=alpha_loss)
+        grad_alpha = torch.autograd.grad(alpha_loss, [L.log_alpha])
+        ok_alpha = sac_common.all_finite(grad_alpha, alpha_loss)
+        sac_common.adam_apply(L.a_optimizer, [L.log_alpha], grad_alpha, ok_alpha)
+        ok = ok & ok_alpha
         L.refresh_alpha()
+    L.skipped.add_((~ok).long())
     tags = {"rescaled": "rescale_frac", "cos": "cos_gr_ge"}
-    return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e, "skipped": int(skipped),
+    return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e,
             **{f"pegrad/{tags.get(k, k)}": v for k, v in st.items()}}
 
 
@@ -451,6 +457,7 @@ def main(args: Args) -> None:
     progress = sac_common.make_progress(args, s["global_step"], device)
     stager, stats = sac_common.Stager(obs_dim, act_dim, device), obs_rms.torch_stats()
     stager.put_obs(obs)
+    critic_step, actor_step = sac_common.make_steps(args, L, rb, stats, update_critics, update_actor)
     if s["energy_scale"] is not None:
         L.energy_scale.fill_(s["energy_scale"])
 
@@ -475,17 +482,13 @@ def main(args: Args) -> None:
                 s["energy_scale"] = max(float(rb.energy[:rb.size].mean()), 1e-6)
                 L.energy_scale.fill_(s["energy_scale"])
                 progress.mark("learning")
-            data = rb.sample(args.batch_size)
-            logs.update(update_critics(L, data, stats))
-            s["skipped_updates"] += logs.pop("skipped")
+            logs.update(critic_step())
             if global_step % args.policy_frequency == 0:
                 diagnose = bool(args.diag_every) and global_step % args.diag_every == 0
                 for _ in range(args.policy_frequency):
-                    out = update_actor(L, data, stats, diagnose)
-                    s["skipped_updates"] += out.pop("skipped")
-                    for k, v in out.items():
+                    for k, v in actor_step(diagnose).items():
                         if k.startswith("pegrad/"):
-                            diag.setdefault(k, []).append(v)
+                            diag.setdefault(k, []).append(v.clone())  # a captured step reuses v
                         else:
                             logs[k] = v
             if global_step % args.target_network_frequency == 0:
