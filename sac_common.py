@@ -396,17 +396,17 @@ def adam_apply(opt: torch.optim.Adam, params, grads, ok: torch.Tensor) -> None:
     okf = ok.to(m[0].dtype)
     grads = [torch.where(ok, x, torch.zeros_like(x)) for x in grads]
     torch._foreach_add_(steps, okf)
-    t = steps[0].clamp_min(1.0)
+    t = steps[0].to(torch.float64).clamp_min(1.0)  # bias corrections in float64, as Adam's Python floats
     w1, w2 = (1 - b1) * okf, (1 - b2) * okf
     torch._foreach_mul_(m, 1 - w1)
     torch._foreach_add_(m, torch._foreach_mul(grads, w1))
     torch._foreach_mul_(v, 1 - w2)
     torch._foreach_add_(v, torch._foreach_mul(torch._foreach_mul(grads, grads), w2))
     denom = torch._foreach_sqrt(v)
-    torch._foreach_div_(denom, (1 - b2 ** t).sqrt())
+    torch._foreach_div_(denom, (1 - b2 ** t).sqrt().to(okf.dtype))
     torch._foreach_add_(denom, eps)
     upd = torch._foreach_div(m, denom)
-    torch._foreach_mul_(upd, -lr * okf / (1 - b1 ** t))
+    torch._foreach_mul_(upd, (-lr * okf / (1 - b1 ** t)).to(okf.dtype))
     torch._foreach_add_(params, upd)
 
 
@@ -476,10 +476,11 @@ class CudaGraphStep:
         return self.out
 
 
-def make_steps(args, L, rb, stats, update_critics, update_actor):
+def make_steps(args, L, rb, stats, update_critics, update_actor, wrap=None):
     """The loop's two steps, built once: ``critic_step()`` samples a batch (into the buffer's
     static batch) and takes the critics' TD step; ``actor_step(diagnose)`` takes the actor's
-    (and alpha's) step on that same batch. Each runs as :func:`compile_step` says."""
+    (and alpha's) step on that same batch. Each runs as :func:`compile_step` says (or as
+    ``wrap(fn)`` says: the tests trace them with ``fullgraph=True``)."""
     import inspect
 
     rb.reserve(args.batch_size)
@@ -494,8 +495,9 @@ def make_steps(args, L, rb, stats, update_critics, update_actor):
     def actor_step_diag():
         return update_actor(L, rb.batch(), stats, True)
 
-    critic, actor = compile_step(critic_step, args), compile_step(actor_step, args)
-    actor_diag = compile_step(actor_step_diag, args) if has_diag else None
+    wrap = wrap or (lambda fn: compile_step(fn, args))
+    critic, actor = wrap(critic_step), wrap(actor_step)
+    actor_diag = wrap(actor_step_diag) if has_diag else None
     return critic, lambda diagnose=False: actor_diag() if diagnose else actor()
 
 

@@ -1,0 +1,155 @@
+"""Issue 12: the SAC update steps compile whole (no graph breaks), do not recompile as the buffer
+fills or alpha moves, and compiled (inductor) gives eager's losses. Tiny networks (hidden 32):
+inductor compiles on a CPU are slow, so the inductor test compiles one script's steps once."""
+
+import numpy as np
+import pytest
+import torch
+
+import sac_common
+import sac_lambda
+import sac_pcgrad
+import sac_pegrad
+from tests.test_sac import TINY, scalars
+
+SCRIPTS = {"sac_pegrad": sac_pegrad, "sac_pcgrad": sac_pcgrad, "sac_lambda": sac_lambda}
+
+
+def built(module, arch, autotune, obs_dim=7, act_dim=3, n=200, **extra):
+    """A Learner, a half-filled buffer (random rows) and normaliser statistics, as the loop has them."""
+    torch.manual_seed(0)
+    args = module.Args(arch=arch, hidden_dim=32, batch_size=16, autotune=autotune, cuda=False, **extra)
+    L = module.Learner(args, obs_dim, act_dim, "cpu")
+    rb = sac_common.ReplayBuffer(4 * n, obs_dim, act_dim, "cpu")
+    rng = np.random.default_rng(0)
+    norm = sac_common.ObsNormalizer(obs_dim)
+    for _ in range(n):
+        o, o2 = rng.normal(size=obs_dim), rng.normal(size=obs_dim)
+        rb.add(o, o2, rng.uniform(-1, 1, act_dim), rng.normal(), abs(rng.normal()), float(rng.random() < 0.05))
+        norm.update(o)
+    L.energy_scale.fill_(1.3)
+    return args, L, rb, norm.torch_stats()
+
+
+@pytest.mark.parametrize("autotune", [True, False])
+@pytest.mark.parametrize("arch", ["mlp", "simba"])
+@pytest.mark.parametrize("name", sorted(SCRIPTS))
+def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
+    module = SCRIPTS[name]
+    extra = {"projection": "adam"} if name != "sac_lambda" and arch == "simba" else {}
+    args, L, rb, stats = built(module, arch, autotune, **extra)
+    torch._dynamo.reset()
+    torch._dynamo.config.trace_autograd_ops = True
+    critic, actor = sac_common.make_steps(args, L, rb, stats, module.update_critics, module.update_actor,
+                                          wrap=lambda fn: torch.compile(fn, fullgraph=True, backend="eager"))
+    before = [p.detach().clone() for p in L.actor_params]
+    out = critic()  # fullgraph=True: a graph break would raise here
+    assert all(torch.isfinite(v).all() for v in out.values())
+    for diagnose in ((False, True) if name != "sac_lambda" else (False,)):
+        out = actor(diagnose)
+        assert all(torch.isfinite(v).all() for v in out.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, L.actor_params))  # the step did step
+    assert int(L.skipped) == 0
+
+
+def test_twenty_training_steps_do_not_recompile(tmp_path, monkeypatch):
+    """The buffer grows, alpha is tuned, the energy scale is set, diagnostics come and go: no recompiles."""
+    monkeypatch.setattr(sac_common, "compile_step", lambda fn, args: torch.compile(fn, fullgraph=True, backend="eager"))
+    torch._dynamo.reset()
+    torch._dynamo.config.trace_autograd_ops = True
+    monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
+    cfg = {**TINY, "learning_starts": 100, "total_timesteps": 120, "log_every": 5, "diag_every": 3}
+    sac_pegrad.main(sac_pegrad.Args(**cfg, compile=True, run_dir=str(tmp_path)))
+    s = scalars(tmp_path)
+    assert len(s["losses/qf1_loss"]) == 4 and len({v for _, v in s["losses/alpha"]}) > 1
+
+
+def test_compiled_inductor_losses_equal_eager(tmp_path):
+    """36 updates of a tiny PEGrad run (MLP, hidden 32), eager against inductor with
+    ``fallback_random`` (the same random numbers): every logged loss within rtol 1e-3 / atol 1e-5
+    (inductor fuses and reorders float32 arithmetic; the runs drift apart only in the last bits)."""
+    import torch._inductor.config as ic
+
+    cfg = {**TINY, "learning_starts": 1000, "total_timesteps": 1036, "log_every": 5, "diag_every": 0}
+    sac_pegrad.main(sac_pegrad.Args(**cfg, run_dir=str(tmp_path / "eager")))
+    torch._dynamo.reset()
+    old = ic.fallback_random
+    ic.fallback_random = True
+    try:
+        sac_pegrad.main(sac_pegrad.Args(**cfg, compile=True, run_dir=str(tmp_path / "compiled")))
+    finally:
+        ic.fallback_random = old
+        torch._dynamo.reset()
+    a, b = scalars(tmp_path / "eager"), scalars(tmp_path / "compiled")
+    for tag in ("losses/qf1_loss", "losses/qfe1_loss", "losses/actor_loss", "losses/actor_loss_energy",
+                "losses/alpha", "pegrad/cos_gr_ge"):
+        va, vb = np.array([v for _, v in a[tag]]), np.array([v for _, v in b[tag]])
+        assert len(va) == len(vb) >= 7, tag
+        np.testing.assert_allclose(vb, va, rtol=1e-3, atol=1e-5, err_msg=tag)
+
+
+def test_cudagraphs_without_a_gpu_is_one_line():
+    from tests.test_sac import run_cli
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is here")
+    p = run_cli("sac_pegrad.py", "--cudagraphs")
+    err = [ln for ln in p.stderr.strip().splitlines() if "WARNING" not in ln and "GLFW" not in ln and "warnings.warn" not in ln]
+    assert p.returncode != 0 and len(err) == 1 and err[0].startswith("error: --cudagraphs needs a CUDA GPU"), p.stderr
+
+
+def test_masked_adam_is_torch_adam_and_skips_bit_for_bit():
+    torch.manual_seed(0)
+    ps = [torch.randn(5, 3, dtype=torch.float64), torch.randn(3, dtype=torch.float64)]
+    ref = [p.clone().requires_grad_(True) for p in ps]
+    mine = [p.clone().requires_grad_(True) for p in ps]
+    o_ref, o_mine = torch.optim.Adam(ref, lr=1e-2), torch.optim.Adam(mine, lr=1e-2)
+    sac_common.adam_init(o_mine)
+    for k in range(6):
+        gs = [torch.randn_like(p) for p in ps]
+        if k == 3:  # a NaN: the step is skipped, nothing changes
+            gs[1] = gs[1].clone()
+            gs[1][0] = float("nan")
+            snap = [p.detach().clone() for p in mine] + [t.clone() for st in o_mine.state.values() for t in st.values()]
+        else:
+            for p, g in zip(ref, gs):
+                p.grad = g
+            o_ref.step()
+        ok = sac_common.all_finite(gs)
+        assert bool(ok) == (k != 3)
+        sac_common.adam_apply(o_mine, mine, gs, ok)
+        if k == 3:
+            now = [p.detach() for p in mine] + [t for st in o_mine.state.values() for t in st.values()]
+            assert all(torch.equal(a, b) for a, b in zip(snap, now))
+        for a, b in zip(ref, mine):
+            torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-14)
+    assert float(o_mine.state[mine[0]]["step"]) == 5.0
+
+
+def test_device_normaliser_and_buffer_match_the_numpy_ones():
+    rng = np.random.default_rng(1)
+    xs = rng.normal(size=(50, 4)) * [1, 10, 0.1, 3] + [0, 5, -2, 1]
+    norm = sac_common.ObsNormalizer(4)
+    mean, var, count = np.zeros(4), np.ones(4), 1e-4
+    for x in xs:  # the old numpy Welford, one observation at a time
+        delta, tot = x - mean, count + 1
+        mean = mean + delta / tot
+        var = (var * count + delta**2 * count / tot) / tot
+        count = tot
+        norm.update(torch.as_tensor(x))
+    np.testing.assert_allclose(norm.mean, mean, rtol=1e-12)
+    np.testing.assert_allclose(norm.var, var, rtol=1e-12)
+    st = norm.torch_stats()
+    np.testing.assert_allclose(st[1].numpy(), 1 / np.sqrt(var + 1e-8), rtol=1e-6)
+    rb = sac_common.ReplayBuffer(8, 4, 2, "cpu")
+    for i in range(11):  # wraps around
+        rb.add(xs[i], xs[i + 1], [i, -i], i, 2 * i, i % 2)
+    assert rb.size == 8 and float(rb.size_t) == 8.0 and rb.pos == 3
+    d = rb.state_dict()
+    assert d["obs"].shape == (8, 4) and d["rew"].shape == (8,)
+    rb2 = sac_common.ReplayBuffer(8, 4, 2, "cpu")
+    rb2.load_state_dict(d)
+    assert torch.equal(rb2.data, rb.data) and float(rb2.size_t) == 8.0
+    batch = rb.sample(1000)
+    assert set(batch["rew"].tolist()) == {3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0}  # only filled rows, all of them
+    torch.testing.assert_close(batch["energy"], 2 * batch["rew"])
