@@ -252,42 +252,54 @@ def load_policy(ckpt: dict, args_cls, actor_cls, device="cpu"):
 def evaluate(actor, stats, args, device, make_env, qf=None, energy_scale=None) -> dict:
     """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time).
 
+    The episodes run in lockstep, one env each (episode ``k`` from ``reset(seed=seed + 100_000
+    + k)``, as when they ran one after another): one actor forward pass per step for all
+    still-running episodes, one copy back.
+
     With ``qf`` and ``energy_scale``, also the energy critic's bias: ``Q_e(s_t, a_t)`` at the
     evaluated states and actions against the Monte-Carlo discounted energy ``sum_k gamma^k
     e_{t+k}`` of the same episode, over the steps whose discounted tail beyond a time-limit
     truncation weighs < 1e-3 (all steps of a terminated episode). The critic's targets
     follow the stochastic policy, so part of the gap is the policy's noise, not critic error.
     """
-    env = make_env(args, seed=args.seed + 100_000)  # the script's make_env(args, seed)
-    rets, energies, lengths = [], [], []
+    n = args.eval_episodes
+    envs_ = [make_env(args, seed=args.seed + 100_000) for _ in range(n)]  # the script's make_env(args, seed)
+    obs = [e.reset(seed=args.seed + 100_000 + k)[0] for k, e in enumerate(envs_)]
+    xs, acts, es = [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)]
+    ep_info, terms, live = [None] * n, [False] * n, list(range(n))
+    while live:
+        with torch.no_grad():
+            x = normalize(torch.as_tensor(np.stack([obs[k] for k in live]), device=device), stats)
+            a = actor.act(x)
+        a_np = a.cpu().numpy()
+        still = []
+        for j, k in enumerate(live):
+            obs[k], _, term, trunc, info = envs_[k].step(a_np[j])
+            xs[k].append(x[j]); acts[k].append(a[j]); es[k].append(info["energy"])
+            if term or trunc:
+                ep_info[k], terms[k] = info["episode"], bool(term)
+            else:
+                still.append(k)
+        live = still
+    for e in envs_:
+        e.close()
+    horizon = int(np.ceil(np.log(1e-3) / np.log(args.gamma))) if 0 < args.gamma < 1 else 0
     q_pred = q_mc = 0.0
     n_q = 0
-    horizon = int(np.ceil(np.log(1e-3) / np.log(args.gamma))) if 0 < args.gamma < 1 else 0
-    for ep in range(args.eval_episodes):
-        obs, _ = env.reset(seed=args.seed + 100_000 + ep)
-        xs, acts, es = [], [], []
-        while True:
-            with torch.no_grad():
-                x = normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats)
-                a = actor.act(x)[0]
-            obs, _, term, trunc, info = env.step(a.cpu().numpy())
-            xs.append(x[0]); acts.append(a); es.append(info["energy"])
-            if term or trunc:
-                ep_info = info["episode"]
-                rets.append(ep_info["r"]); energies.append(ep_info["e"]); lengths.append(ep_info["l"])
-                break
-        n_valid = len(es) if term else max(len(es) - horizon, 0)
+    for k in range(n):
+        n_valid = len(es[k]) if terms[k] else max(len(es[k]) - horizon, 0)
         if qf is not None and energy_scale is not None and n_valid > 0:
-            g = np.zeros(len(es))
+            g = np.zeros(len(es[k]))
             acc = 0.0
-            for t in range(len(es) - 1, -1, -1):
-                acc = es[t] + args.gamma * acc
+            for t in range(len(es[k]) - 1, -1, -1):
+                acc = es[k][t] + args.gamma * acc
                 g[t] = acc
             with torch.no_grad():
-                q = qf(torch.stack(xs[:n_valid]), torch.stack(acts[:n_valid]))
+                q = qf(torch.stack(xs[k][:n_valid]), torch.stack(acts[k][:n_valid]))
                 qe = energy_scale * torch.max(q[2], q[3])
             q_pred += float(qe.sum()); q_mc += float(g[:n_valid].sum()); n_q += n_valid
-    env.close()
+    rets = [i["r"] for i in ep_info]
+    energies, lengths = [i["e"] for i in ep_info], [i["l"] for i in ep_info]
     out = {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
            "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths))}
     if n_q:

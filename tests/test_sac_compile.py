@@ -153,3 +153,51 @@ def test_device_normaliser_and_buffer_match_the_numpy_ones():
     batch = rb.sample(1000)
     assert set(batch["rew"].tolist()) == {3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0}  # only filled rows, all of them
     torch.testing.assert_close(batch["energy"], 2 * batch["rew"])
+
+
+def _sequential_evaluate(actor, stats, args, device, make_env, qf, energy_scale):
+    """The evaluation as it was before issue 12: one episode after another, one env, batch of one."""
+    env = make_env(args, seed=args.seed + 100_000)
+    rets, energies, lengths, q_pred, q_mc, n_q = [], [], [], 0.0, 0.0, 0
+    horizon = int(np.ceil(np.log(1e-3) / np.log(args.gamma)))
+    for ep in range(args.eval_episodes):
+        obs, _ = env.reset(seed=args.seed + 100_000 + ep)
+        xs, acts, es = [], [], []
+        while True:
+            with torch.no_grad():
+                x = sac_common.normalize(torch.as_tensor(obs, device=device).unsqueeze(0), stats)
+                a = actor.act(x)[0]
+            obs, _, term, trunc, info = env.step(a.cpu().numpy())
+            xs.append(x[0]); acts.append(a); es.append(info["energy"])
+            if term or trunc:
+                rets.append(info["episode"]["r"]); energies.append(info["episode"]["e"]); lengths.append(info["episode"]["l"])
+                break
+        n_valid = len(es) if term else max(len(es) - horizon, 0)
+        if n_valid > 0:
+            g, acc = np.zeros(len(es)), 0.0
+            for t in range(len(es) - 1, -1, -1):
+                acc = es[t] + args.gamma * acc
+                g[t] = acc
+            with torch.no_grad():
+                q = qf(torch.stack(xs[:n_valid]), torch.stack(acts[:n_valid]))
+            q_pred += float((energy_scale * torch.max(q[2], q[3])).sum()); q_mc += float(g[:n_valid].sum()); n_q += n_valid
+    env.close()
+    return {"return": float(np.mean(rets)), "energy": float(np.mean(energies)),
+            "energy_per_step": float(np.sum(energies) / np.sum(lengths)), "length": float(np.mean(lengths)),
+            "qe_pred": q_pred / n_q}
+
+
+@pytest.mark.parametrize("env", ["cartpole-balance", "hopper-hop"])
+def test_lockstep_evaluation_gives_the_sequential_numbers(env):
+    args = sac_pegrad.Args(env=env, arch="mlp", hidden_dim=32, eval_episodes=3, gamma=0.9, cuda=False)
+    e = sac_pegrad.make_env(args, seed=0)
+    obs_dim, act_dim = e.observation_space.shape[0], e.action_space.shape[0]
+    e.close()
+    torch.manual_seed(3)
+    actor, qf = sac_pegrad.Actor(obs_dim, act_dim, args), sac_pegrad.Critics(obs_dim, act_dim, args)
+    norm = sac_common.ObsNormalizer(obs_dim)
+    norm.update(torch.randn(64, obs_dim) * 2 + 1)
+    new = sac_common.evaluate(actor, norm.torch_stats(), args, "cpu", sac_pegrad.make_env, qf, 1.7)
+    old = _sequential_evaluate(actor, norm.torch_stats(), args, "cpu", sac_pegrad.make_env, qf, 1.7)
+    for k, v in old.items():
+        assert new[k] == pytest.approx(v, rel=1e-6, abs=1e-9), k
