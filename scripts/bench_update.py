@@ -16,6 +16,14 @@ methods interleaved so machine noise hits all alike), observation 223 / action
   action copies + two sequential actor VJPs), ``split+batched-vjp`` (the same,
   the two actor VJPs as one batched backward; what the scripts use).
 
+Part 1b (``--modes``), the scripts' own steps as the loop runs them
+(``sac_common.make_steps``: buffer sampling, critic TD step, actor step with Adam,
+alpha), ms per env step (one critic + one actor step), per script and mode:
+``eager``, ``compile`` (``torch.compile``, inductor) and ``cudagraphs`` (compile +
+CUDA-graph capture; CUDA only). ``--device cuda`` runs it all on the GPU, with
+``torch.cuda.synchronize()`` around every timed region (else only the kernel
+launches would be timed). The cudagraphs mode has not been run on a GPU yet.
+
 Part 2 (``--sps``): full training-loop steps/s of the three scripts side by
 side on one env (TensorBoard ``charts/SPS`` at the end of each run; the
 warm-up steps are identical for all three), in alternating rounds, and the
@@ -40,11 +48,54 @@ import sac_pcgrad  # noqa: E402
 import sac_pegrad  # noqa: E402
 
 
+DEVICE = torch.device("cpu")
+
+
+def sync() -> None:
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize()
+
+
 def timeit(fn, iters: int) -> float:
+    sync()
     t0 = time.perf_counter()
     for _ in range(iters):
         fn()
+    sync()
     return (time.perf_counter() - t0) / iters * 1e3
+
+
+def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: int, iters: int, repeats: int,
+                    modes) -> dict:
+    """ms per env step (critic step + actor step, built by ``sac_common.make_steps``) per script and mode."""
+    import sac_common
+
+    out = {}
+    for name, mod, extra in (("lambda", sac_lambda, {"lam": 0.01}), ("PCGrad+", sac_pcgrad, {}),
+                             ("PEGrad", sac_pegrad, {"diag_every": 0})):
+        for mode in modes:
+            torch._dynamo.reset()
+            torch.manual_seed(0)
+            args = mod.Args(arch=arch, hidden_dim=hidden, batch_size=batch, compile=mode != "eager",
+                            cudagraphs=mode == "cudagraphs", cuda=DEVICE.type == "cuda", **extra)
+            L = mod.Learner(args, obs_dim, act_dim, DEVICE)
+            L.energy_scale.fill_(1.0)
+            rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE)
+            rb.data.normal_()
+            rb.data[:, -1] = 0.0  # not terminal
+            rb.size, rb.pos = 10_000, 0
+            rb.size_t.fill_(10_000.0)
+            norm = sac_common.ObsNormalizer(obs_dim, device=DEVICE)
+            critic, actor = sac_common.make_steps(args, L, rb, norm.torch_stats(), mod.update_critics, mod.update_actor)
+
+            def one():
+                critic()
+                actor()
+
+            for _ in range(5):  # warm-up: compiles, captures
+                one()
+            out[(name, mode)] = float(np.median([timeit(one, iters) for _ in range(repeats)]))
+    return out
 
 
 def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: int, iters: int, repeats: int):
@@ -166,7 +217,7 @@ def sps_benchmark(env: str, arch: str, hidden: int, steps: int, learning_starts:
                 args = mod.Args(env=env, arch=arch, hidden_dim=hidden, total_timesteps=learning_starts + steps,
                                 learning_starts=learning_starts, eval_every=0, eval_episodes=1,
                                 log_every=learning_starts + steps - 1, print_every=10**9, checkpoint_every=0,
-                                run_dir=d, **extra)
+                                run_dir=d, cuda=DEVICE.type == "cuda", **extra)
                 mod.main(args)
                 ea = EventAccumulator(d)
                 ea.Reload()
@@ -184,6 +235,9 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    p.add_argument("--modes", nargs="*", default=[], choices=["eager", "compile", "cudagraphs"],
+                   help="also time the scripts' own steps in these modes (part 1b)")
     p.add_argument("--sps", action="store_true", help="also measure full training-loop SPS of the three scripts")
     p.add_argument("--sps-env", default="cheetah-run")
     p.add_argument("--sps-arch", default="mlp")
@@ -192,12 +246,17 @@ def main() -> None:
     p.add_argument("--sps-learning-starts", type=int, default=500)
     p.add_argument("--sps-rounds", type=int, default=3)
     a = p.parse_args()
+    global DEVICE
+    DEVICE = torch.device(a.device)
+    if "cudagraphs" in a.modes and DEVICE.type != "cuda":
+        raise SystemExit("error: --modes cudagraphs needs --device cuda")
     if a.threads:
         torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, obs {a.obs_dim}, act {a.act_dim}, "
           f"batch {a.batch_size}, hidden {a.hidden_dim}")
     for arch in a.archs:
-        t, exact = update_benchmarks(arch, a.obs_dim, a.act_dim, a.batch_size, a.hidden_dim, a.iters, a.repeats)
+        with DEVICE:  # part 1 on the chosen device
+            t, exact = update_benchmarks(arch, a.obs_dim, a.act_dim, a.batch_size, a.hidden_dim, a.iters, a.repeats)
         print(f"\n[{arch}] ms per update (median of {a.repeats} x {a.iters})")
         for k, v in t.items():
             print(f"  {k:<24}{v:9.2f}")
@@ -207,6 +266,11 @@ def main() -> None:
               + ", ".join(f"{m} {v:.2f} ms" for m, v in per_step.items())
               + f"; PEGrad/lambda throughput {per_step['lambda'] / per_step['PEGrad']:.3f}x")
         print("  exactness vs two-backward: " + "; ".join(f"{k}: {v}" for k, v in exact.items()))
+        if a.modes:
+            st = step_benchmarks(arch, a.obs_dim, a.act_dim, a.batch_size, a.hidden_dim, a.iters, a.repeats, a.modes)
+            print(f"  the scripts' steps on {DEVICE} (critic + actor step, ms per env step, median of {a.repeats} x {a.iters}):")
+            for (name, mode), v in st.items():
+                print(f"    {name:<8} {mode:<11}{v:9.2f}   x{st[(name, a.modes[0])] / v:.2f} vs {a.modes[0]}")
     if a.sps:
         sps = sps_benchmark(a.sps_env, a.sps_arch, a.sps_hidden_dim, a.sps_steps, a.sps_learning_starts,
                             a.sps_rounds)
