@@ -1,10 +1,12 @@
 """What the three SAC scripts share that is not their algorithm (CleanRL keeps the like in
-``cleanrl_utils`` and in Gymnasium's wrappers): the running observation normaliser, the
-checkpoint -> policy loader, the deterministic evaluation (with the energy critic's bias
-against the Monte-Carlo energy), what Adam does with a gradient (its next step, and its diagonal
-preconditioner, the metric of ``--projection adam``), writing a flat gradient into the
-parameters, and the log-interval scalars. The networks, the buffer, the projection, the update
-steps and the loop stay in each script.
+``cleanrl_utils`` and in Gymnasium's wrappers): the running observation normaliser (on the
+device), the replay buffer (one device tensor, a device-side size), the staging of each env
+step's host <-> device traffic, the checkpoint -> policy loader, the deterministic evaluation
+(episodes in lockstep; with the energy critic's bias against the Monte-Carlo energy), what Adam
+does with a gradient (its next step, its diagonal preconditioner, the metric of ``--projection
+adam``, and the branch-free masked step the scripts take), how the update steps run (eager,
+``--compile``, ``--cudagraphs``: :func:`make_steps`), and the log-interval scalars. The
+networks, the projection, the update steps and the loop stay in each script.
 """
 
 from __future__ import annotations
