@@ -267,7 +267,8 @@ class Learner:
 
     def refresh_alpha(self) -> None:
         with torch.no_grad():
-            self.alpha_t.copy_(self.log_alpha[0].exp() if self.args.autotune else torch.full_like(self.alpha_t, self.args.alpha))
+            a = self.log_alpha[0].exp() if self.args.autotune else torch.full_like(self.alpha_t, self.args.alpha)
+            self.alpha_t.copy_(a)
 
     def alpha(self) -> float:
         return float(self.alpha_t)
