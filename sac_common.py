@@ -408,20 +408,19 @@ def adam_apply(opt: torch.optim.Adam, params, grads, ok: torch.Tensor) -> None:
     st = [opt.state[p] for p in params]
     m, v, steps = [s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st]
     okf = ok.to(m[0].dtype)
-    grads = [torch.where(ok, x, torch.zeros_like(x)) for x in grads]
+    grads = [torch.where(ok, x, 0.0) for x in grads]  # zero where skipped: then (1 - b) g = 0 exactly
     torch._foreach_add_(steps, okf)
     t = steps[0].to(torch.float64).clamp_min(1.0)  # bias corrections in float64, as Adam's Python floats
-    w1, w2 = (1 - b1) * okf, (1 - b2) * okf
-    torch._foreach_mul_(m, 1 - w1)
-    torch._foreach_add_(m, torch._foreach_mul(grads, w1))
-    torch._foreach_mul_(v, 1 - w2)
-    torch._foreach_add_(v, torch._foreach_mul(torch._foreach_mul(grads, grads), w2))
+    torch._foreach_mul_(m, 1 - (1 - b1) * okf)  # b1 where stepping, 1 where skipped
+    torch._foreach_add_(m, grads, alpha=1 - b1)
+    torch._foreach_mul_(v, 1 - (1 - b2) * okf)
+    torch._foreach_addcmul_(v, grads, grads, value=1 - b2)
     denom = torch._foreach_sqrt(v)
     torch._foreach_div_(denom, (1 - b2 ** t).sqrt().to(okf.dtype))
     torch._foreach_add_(denom, eps)
-    upd = torch._foreach_div(m, denom)
-    torch._foreach_mul_(upd, (-lr * okf / (1 - b1 ** t)).to(okf.dtype))
-    torch._foreach_add_(params, upd)
+    # as Adam(capturable=True): p += m / (denom / -step_size); skipped: step_size 0, m / inf = 0
+    torch._foreach_div_(denom, (-lr * okf / (1 - b1 ** t)).to(okf.dtype))
+    torch._foreach_addcdiv_(params, m, denom)
 
 
 def unflatten(params, flat: torch.Tensor) -> list:
