@@ -8,23 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-import envs
 import sac_pcgrad
 import sac_pegrad
+from tests.test_sac import real_minibatch  # the same cheetah-run minibatch as the gradient tests
 
 MODULES = {"pegrad": (sac_pegrad, sac_pegrad.pegrad_project), "pcgrad": (sac_pcgrad, sac_pcgrad.pcgrad_project)}
-
-
-def real_minibatch(n=128, seed=0):
-    env = envs.make_env("cheetah-run", seed=seed)
-    obs, _ = env.reset()
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        out.append(obs)
-        obs, *_ = env.step(rng.uniform(-1, 1, 6).astype(np.float32))
-    x = np.array(out)
-    return torch.as_tensor((x - x.mean(0)) / (x.std(0) + 1e-8), dtype=torch.float64)
 
 
 def agent(module, arch="mlp", seed=0):
