@@ -94,13 +94,13 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """entropy coefficient: fixed with --no-autotune, else the initial value of the tuned one"""
     autotune: bool = True
     """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
-    # defaults: the best PEGrad form on the CPU fidelity benchmark (docs/cpu_fidelity.md, provisional:
-    # 1 seed so far); the paper's exact form is --energy-loss paper --energy-units raw --projection plain
-    energy_loss: Literal["paper", "critic"] = "critic"
+    # defaults: the paper's form, the only one that met the energy/return bar on a task Base learns in
+    # the CPU fidelity benchmark so far (docs/cpu_fidelity.md; the evidence is still thin)
+    energy_loss: Literal["paper", "critic"] = "paper"
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
-    energy_units: Literal["raw", "normalised"] = "normalised"
+    energy_units: Literal["raw", "normalised"] = "raw"
     """Q_e in the actor's energy loss: `raw` (env energy units, the paper's) or `normalised` (Q_e / s)"""
-    projection: Literal["plain", "adam"] = "adam"
+    projection: Literal["plain", "adam"] = "plain"
     """`plain` (Algorithm 1) or `adam`: orthogonal to g_R and norm-capped in Adam's preconditioned metric"""
 
     # networks
