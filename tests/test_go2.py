@@ -107,15 +107,20 @@ def test_energy_is_meter_of_applied_pd_torques():
 
 
 # ------------------------------------------------------------------ task
-def test_standing_5s_zero_action():
-    env = _env(seed=0, fixed_command=(0.0, 0.0, 0.0))
+def stand_zero_action(env, seconds=5.0):
+    """Zero action from reset for ``seconds``: base heights per step and the last info (never ends)."""
     env.reset()
     heights = []
-    for _ in range(int(5.0 / go2.DT)):
-        _, r, term, trunc, info = env.step(np.zeros(12))
+    for _ in range(int(seconds / go2.DT)):
+        _, _, term, trunc, info = env.step(np.zeros(12))
         assert not term and not trunc
         heights.append(env.sim.qpos[0, 2])
-    heights = np.array(heights)
+    return np.array(heights), info
+
+
+def test_standing_5s_zero_action():
+    env = _env(seed=0, fixed_command=(0.0, 0.0, 0.0))
+    heights, info = stand_zero_action(env)
     assert 0.20 < heights[50:].min() and heights[50:].max() < 0.36
     assert np.ptp(heights[-50:]) < 0.005  # settled
     roll, pitch = go2.roll_pitch(env.sim.qpos[:, 3:7])
@@ -516,14 +521,7 @@ def test_gpu_model_variant_stands_and_replays_the_demos():
     colliding = [m.geom(g).name for g in range(m.ngeom) if m.geom_contype[g] or m.geom_conaffinity[g]]
     assert sorted(colliding) == sorted(("floor",) + go2.FOOT_NAMES + go2.BASE_GEOMS)
     assert (m.opt.iterations, m.opt.ls_iterations) == (10, 20)
-    env = _env(seed=0, fixed_command=(0.0, 0.0, 0.0), model_options=opts)
-    env.reset()
-    heights = []
-    for _ in range(int(5.0 / go2.DT)):
-        _, _, term, trunc, _ = env.step(np.zeros(12))
-        assert not term and not trunc
-        heights.append(env.sim.qpos[0, 2])
-    heights = np.array(heights)
+    heights, _ = stand_zero_action(_env(seed=0, fixed_command=(0.0, 0.0, 0.0), model_options=opts))
     assert 0.20 < heights[50:].min() and heights[50:].max() < 0.36 and np.ptp(heights[-50:]) < 0.005
     walk = _env(seed=1, fixed_command=(0.5, 0.0, 0.0), model_options=opts)
     frames, vel, fell, _, _ = gen.replay((0.5, 0.0, 0.0), seconds=4.0, seed=1, env=walk)
