@@ -90,6 +90,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
     energy_units: Literal["raw", "normalised"] = "raw"
     """Q_e in the actor's energy loss: `raw` (env energy units, the paper's) or `normalised` (Q_e / s)"""
+    energy_grad: Literal["sample", "mean"] = "sample"
+    """where the energy critic's gradient reaches the policy: `sample` (the paper: mean and noise scale
+    through the reparameterised action) or `mean` (noise scale detached; docs/cpu_fidelity.md)"""
     projection: Literal["plain", "adam"] = "plain"
     """`plain` (conflict test and projection in Euclidean space) or `adam`: both in Adam's preconditioned metric"""
 
@@ -260,13 +263,17 @@ class Actor(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
         return mean, log_std
 
-    def sample(self, obs):
+    def sample(self, obs, mean_path: bool = False):
+        """``(a, log pi)``; with ``mean_path`` also ``a`` again, its gradient through the mean only."""
         mean, log_std = self(obs)
         std = log_std.exp()
-        x = mean + std * torch.randn_like(mean)
+        eps = torch.randn_like(mean)
+        x = mean + std * eps
         y = torch.tanh(x)
         log_prob = (-0.5 * ((x - mean) / std).pow(2) - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
         log_prob = log_prob - torch.log(1 - y.pow(2) + 1e-6).sum(-1)
+        if mean_path:  # the same value as y; std detached, so no gradient reaches the noise scale
+            return y, log_prob, torch.tanh(mean + std.detach() * eps)
         return y, log_prob
 
     def act(self, obs):
@@ -279,7 +286,8 @@ def load_policy(ckpt: dict, device="cpu"):
 
 
 def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energy_scale, params,
-                    energy_loss: str = "paper", energy_units: str = "raw", parts: dict | None = None):
+                    energy_loss: str = "paper", energy_units: str = "raw", parts: dict | None = None,
+                    energy_grad: str = "sample"):
     """Exact flat ``g_R = grad L_R`` and ``g_E = grad L_E`` from one actor forward pass.
 
     One sampled action ``a`` and one ``log pi``. The critics see two detached copies
@@ -296,8 +304,15 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
     ``parts`` (a dict, diagnostics only): filled with the three separate products
     ``task_critic`` (-grad Q_r), ``energy_critic`` (c grad Q_e) and ``entropy``
     (alpha grad log pi), one third more work; g_R and g_E are then their sums.
+
+    ``energy_grad="mean"``: ``c dQ_e/da`` reaches the actor through a copy of ``a`` whose
+    noise scale is detached (same value), so the energy critic moves the policy's mean
+    action and leaves its exploration noise to L_R's entropy term.
     """
-    a, logp = actor.sample(n_obs)
+    if energy_grad == "mean":
+        a, logp, a_mu = actor.sample(n_obs, mean_path=True)
+    else:
+        a, logp = actor.sample(n_obs)
     a_r = a.detach().requires_grad_(True)
     a_e = a.detach().requires_grad_(True)
     q = qf(n_obs, torch.stack([a_r, a_r, a_e, a_e]))
@@ -313,7 +328,12 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
     else:
         d_a = torch.stack([-dq_r / b, c * dq_e / b, torch.zeros_like(dq_r)])
         d_logp = torch.stack([torch.zeros_like(ent), torch.zeros_like(ent), ent])
-    grads = torch.autograd.grad([a, logp], params, grad_outputs=[d_a, d_logp], is_grads_batched=True)
+    if energy_grad == "mean":  # the energy critic's row moves from a to a_mu
+        d_mu = torch.zeros_like(d_a)
+        d_mu[1], d_a[1] = d_a[1], 0.0
+        grads = torch.autograd.grad([a, logp, a_mu], params, grad_outputs=[d_a, d_logp, d_mu], is_grads_batched=True)
+    else:
+        grads = torch.autograd.grad([a, logp], params, grad_outputs=[d_a, d_logp], is_grads_batched=True)
     flat = torch.cat([g.reshape(d_a.shape[0], -1) for g in grads], 1)
     if parts is None:
         g_r, g_e = flat[0], flat[1]
@@ -403,7 +423,7 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     parts = {} if diagnose else None
     # ALGO LOGIC: the two actor gradients, PCGrad+'s projection on conflict, the sum, the step
     g_r, g_e, loss_r, loss_e, logp = actor_gradients(L.actor, L.qf, n_obs, L.alpha_t, L.energy_scale, L.actor_params,
-                                                     args.energy_loss, args.energy_units, parts)
+                                                     args.energy_loss, args.energy_units, parts, args.energy_grad)
     precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
     update, st = pcgrad_project(g_r, g_e, precond)
     if diagnose:

@@ -22,7 +22,8 @@ def agent(module, arch="mlp", seed=0):
 
 
 def flat_grad(loss, params):
-    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params, retain_graph=True)])
+    grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True, materialize_grads=True)
+    return torch.cat([g.reshape(-1) for g in grads])
 
 
 @pytest.mark.parametrize("name", sorted(MODULES))
@@ -155,3 +156,33 @@ def test_unit_invariance(name, energy_loss, projection):
             torch.testing.assert_close(u1, u2, rtol=1e-10, atol=1e-14)
         elif energy_loss == "paper":  # claims nothing, and is shown to change
             assert float((u1 - u2).norm()) > 1e-3 * float(u1.norm())
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+@pytest.mark.parametrize("energy_loss", ["paper", "critic"])
+def test_energy_grad_mean_reaches_the_mean_only(name, energy_loss):
+    """--energy-grad mean: g_E is autograd of L_E with the sample's noise scale detached, g_R is
+    unchanged, and the energy critic's part leaves the log-std head alone (the sample path moves it)."""
+    module, _ = MODULES[name]
+    actor, qf = agent(module, "simba")
+    x, params = real_minibatch(), list(actor.parameters())
+    alpha, s = 0.2, 3.7
+    out = {}
+    for mode in ("sample", "mean"):
+        torch.manual_seed(1)
+        parts = {}
+        out[mode] = module.actor_gradients(actor, qf, x, alpha, s, params, energy_loss, "raw", parts, mode), parts
+    torch.manual_seed(1)
+    a, logp, a_mu = actor.sample(x, mean_path=True)
+    assert torch.equal(a, a_mu)
+    q_e = qf(x, torch.stack([a_mu] * 4))
+    l_e = s * torch.max(q_e[2], q_e[3]).mean() + (alpha * logp.mean() if energy_loss == "paper" else 0.0)
+    (g_r, g_e, *_), parts = out["mean"]
+    torch.testing.assert_close(g_e, flat_grad(l_e, params), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(g_r, out["sample"][0][0], rtol=1e-12, atol=1e-14)
+    n_std = sum(p.numel() for p in actor.log_std.parameters())
+    idx = {id(p): i for i, p in enumerate(params)}
+    start = sum(p.numel() for p in params[:idx[id(next(actor.log_std.parameters()))]])
+    std_part = slice(start, start + n_std)
+    assert float(parts["energy_critic"][std_part].abs().max()) == 0.0
+    assert float(out["sample"][1]["energy_critic"][std_part].abs().max()) > 1e-8

@@ -36,7 +36,8 @@ def built(module, arch, autotune, obs_dim=7, act_dim=3, n=200, **extra):
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
 def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     module = SCRIPTS[name]
-    extra = {"projection": "adam"} if name != "sac_lambda" and arch == "simba" else {}
+    # the non-default actor paths trace too: the Adam metric on SimBa, the mean-only energy path on MLP
+    extra = ({"projection": "adam"} if arch == "simba" else {"energy_grad": "mean"}) if name != "sac_lambda" else {}
     args, L, rb, stats = built(module, arch, autotune, **extra)
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True
