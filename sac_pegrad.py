@@ -105,6 +105,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     through the reparameterised action) or `mean` (noise scale detached; docs/cpu_fidelity.md)"""
     projection: Literal["plain", "adam"] = "plain"
     """`plain` (Algorithm 1) or `adam`: orthogonal to g_R and norm-capped in Adam's preconditioned metric"""
+    task_ref: Literal["minibatch", "ema"] = "minibatch"
+    """what g_E is projected against and capped by: `minibatch` g_R (the paper) or `ema`, g_R averaged
+    over updates with Adam's beta1 (bias-corrected), a less noisy task direction (docs/cpu_fidelity.md)"""
 
     # networks
     arch: Literal["simba", "mlp"] = "simba"
@@ -139,7 +142,8 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 # ----------------------------------------------------------------------------- projection
-def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor | None = None, eps: float = 1e-300):
+def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor | None = None,
+                   ref: torch.Tensor | None = None, eps: float = 1e-300):
     """PEGrad (Algorithm 1) on two flat gradients; returns ``(update, stats)``.
 
     ``g_E_perp = g_E - (g_R.g_E / g_R.g_R) g_R``; if ``||g_E_perp|| > ||g_R||`` it is
@@ -154,6 +158,10 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
     ||g_R||_P`` -- so that the step a diagonal preconditioner applies, ``P (g_R +
     g_E_perp)``, has an energy part orthogonal to g_R. ``None``: Euclidean (the paper's).
 
+    ``ref`` (flat; ``--task-ref ema``): the task direction g_E is projected against and
+    capped by, in place of g_R itself: ``g_E_perp`` is orthogonal to ``ref`` and
+    ``||g_E_perp|| <= ||ref||``; ``update = g_R + g_E_perp``. ``None``: g_R (the paper's).
+
     Zero gradients: ``g_R = 0`` gives ``update = 0`` (the norm bound
     ``||g_E_perp|| <= ||g_R|| = 0`` leaves no room for an energy step); ``g_E = 0``
     gives ``update = g_R``; never NaN.
@@ -165,15 +173,17 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
     r = g_r.to(torch.float64, copy=True)
     perp = g_e.to(torch.float64, copy=True)  # becomes g_E_perp in place (fewest passes over the vector)
     rr, ee, re = r @ r, perp @ perp, r @ perp
+    d = r if ref is None else ref.to(torch.float64)  # the direction projected against and capped by
+    dd, de = (rr, re) if ref is None else (d @ d, d @ perp)
     if precond is None:
-        m_rr, m_re = rr, re
+        m_dd, m_de = dd, de
     else:
         p = precond.to(torch.float64)
-        pr = p * r
-        m_rr, m_re = pr @ r, pr @ perp
-    perp.addcmul_(r, -m_re / m_rr.clamp_min(eps))  # zero coefficient when g_R = 0
+        pd = p * d
+        m_dd, m_de = pd @ d, pd @ perp
+    perp.addcmul_(d, -m_de / m_dd.clamp_min(eps))  # zero coefficient when the direction is 0
     n_p_euc = torch.linalg.vector_norm(perp)
-    n_r, n_p = (rr.sqrt(), n_p_euc) if precond is None else (m_rr.sqrt(), (perp * p @ perp).sqrt())
+    n_r, n_p = (dd.sqrt(), n_p_euc) if precond is None else (m_dd.sqrt(), (perp * p @ perp).sqrt())
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
     update = r.addcmul_(perp, scale)
     stats = {
@@ -183,6 +193,8 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
         "norm_ge_perp": scale * n_p_euc,
         "rescaled": (n_p > n_r).double(),
     }
+    if ref is not None:
+        stats.update(norm_ref=dd.sqrt(), cos_gr_ref=(d @ g_r.to(torch.float64)) / (dd.sqrt() * rr.sqrt()).clamp_min(eps))
     return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
 
 
@@ -386,6 +398,9 @@ class Learner:
         self.alpha_t = torch.zeros((), device=device)
         self.energy_scale = torch.ones((), device=device)  # s, set once when learning starts
         self.skipped = torch.zeros((), dtype=torch.long, device=device)  # updates skipped for a NaN/inf
+        # --task-ref ema: the running average of g_R and its count (for the bias correction)
+        self.gr_ema = torch.zeros(sum(p.numel() for p in self.actor_params), device=device)
+        self.gr_ema_n = torch.zeros((), device=device)
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             sac_common.adam_init(o)  # the state in place from the start (captured steps update it)
@@ -399,12 +414,16 @@ class Learner:
         return float(self.alpha_t)
 
     def state_dict(self) -> dict:
-        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone()}
+        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone(),
+                "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n.clone()}
 
     def load_state_dict(self, c: dict) -> None:
         for k in self.PARTS:
             getattr(self, k).load_state_dict(c[k])
         self.log_alpha.data.copy_(c["log_alpha"])
+        if "gr_ema" in c:  # checkpoints from before --task-ref have none (and ran with minibatch)
+            self.gr_ema.copy_(c["gr_ema"])
+            self.gr_ema_n.copy_(c["gr_ema_n"])
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             sac_common.adam_init(o)
@@ -433,6 +452,17 @@ def update_critics(L: Learner, data: dict, stats) -> dict:
             "losses/qf_r_values": q_vals[:2].mean(), "losses/qf_e_values": energy_scale * q_vals[2:].mean()}
 
 
+@torch.no_grad()
+def task_ref_ema(L: Learner, g_r: torch.Tensor) -> torch.Tensor:
+    """``--task-ref ema``: fold g_R into its running average (Adam's beta1; a non-finite g_R is
+    left out) and return the bias-corrected average ``m / (1 - beta1^n)``."""
+    b1 = L.actor_optimizer.param_groups[0]["betas"][0]
+    ok = torch.isfinite(g_r).all()
+    L.gr_ema.copy_(torch.where(ok, b1 * L.gr_ema + (1 - b1) * g_r, L.gr_ema))
+    L.gr_ema_n.add_(ok.to(L.gr_ema_n.dtype))
+    return L.gr_ema / (1 - b1 ** L.gr_ema_n).clamp_min(1 - b1)
+
+
 def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     """PEGrad: g_R and g_E from one forward pass, projected, handed to Adam; then alpha (--autotune)."""
     args, n_obs = L.args, normalize(data["obs"], stats)
@@ -441,7 +471,8 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     g_r, g_e, loss_r, loss_e, logp = actor_gradients(L.actor, L.qf, n_obs, L.alpha_t, L.energy_scale, L.actor_params,
                                                      args.energy_loss, args.energy_units, parts, args.energy_grad)
     precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
-    update, st = pegrad_project(g_r, g_e, precond)
+    ref = task_ref_ema(L, g_r) if args.task_ref == "ema" else None
+    update, st = pegrad_project(g_r, g_e, precond, ref)
     if diagnose:
         st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts))
     grads = unflatten(L.actor_params, update)

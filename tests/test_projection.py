@@ -200,3 +200,54 @@ def test_very_unequal_norms(project, sr, se):
     if project is not sac_pcgrad.pcgrad_project:
         assert float(ge.norm()) <= n_r * (1 + 1e-6)
         assert float(stats["rescaled"]) == float(se > sr)
+
+
+@settings(max_examples=300, deadline=None)
+@given(grad_pair(), grad_pair())
+def test_pegrad_against_a_reference_direction(pair, pair2):
+    """--task-ref ema: g_E_perp is orthogonal to and capped by the reference direction, the
+    update is g_R + g_E_perp, and ref = g_R is Algorithm 1 itself."""
+    g_r, g_e = pair
+    n = g_r.numel()
+    ref = pair2[0][:n] if pair2[0].numel() >= n else torch.cat([pair2[0], torch.zeros(n - pair2[0].numel())])
+    update, stats = sac_pegrad.pegrad_project(g_r, g_e, ref=ref)
+    assert torch.isfinite(update).all() and all(torch.isfinite(v).all() for v in stats.values())
+    ge_perp = update.double() - g_r.double()
+    n_d, n_e, n_p = norm64(ref), norm64(g_e), float(np.linalg.norm(ge_perp.numpy()))
+    # float32 rounding of g_R + g_E_perp limits how exactly the difference recovers g_E_perp
+    slack = 1e-6 * norm64(g_r) + 1.5e-45 * np.sqrt(n)
+    assert abs(float(ref.double() @ ge_perp)) <= 1e-5 * n_d * max(n_e, n_d) + slack * n_d + 1e-300
+    assert n_p <= n_d * (1 + 1e-6) + slack
+    same, _ = sac_pegrad.pegrad_project(g_r, g_e, ref=g_r.clone())
+    assert torch.equal(same, sac_pegrad.pegrad_project(g_r, g_e)[0])
+
+
+def test_pegrad_reference_special_cases():
+    g_r, g_e = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 3.0, 4.0])
+    # a zero reference leaves no room for an energy step
+    update, stats = sac_pegrad.pegrad_project(g_r, g_e, ref=torch.zeros(3))
+    assert torch.equal(update, g_r) and all(torch.isfinite(v).all() for v in stats.values())
+    # a reference orthogonal to g_E keeps g_E, capped at ||ref|| (not at ||g_R||)
+    update, stats = sac_pegrad.pegrad_project(g_r, g_e, ref=torch.tensor([0.5, 0.0, 0.0]))
+    torch.testing.assert_close(update, torch.tensor([1.0, 0.3, 0.4]))
+    assert float(stats["norm_ref"]) == pytest.approx(0.5) and float(stats["cos_gr_ref"]) == pytest.approx(1.0)
+    # a reference along g_E removes it entirely
+    update, _ = sac_pegrad.pegrad_project(g_r, g_e, ref=torch.tensor([0.0, 0.6, 0.8]))
+    torch.testing.assert_close(update, g_r)
+
+
+def test_task_ref_ema_is_the_bias_corrected_average():
+    args = sac_pegrad.Args(arch="mlp", hidden_dim=8, task_ref="ema", cuda=False)
+    L = sac_pegrad.Learner(args, 3, 2, "cpu")
+    n = L.gr_ema.numel()
+    g1, g2 = torch.full((n,), 2.0), torch.full((n,), -1.0)
+    torch.testing.assert_close(sac_pegrad.task_ref_ema(L, g1), g1)  # one sample: itself
+    # two: (b1 (1 - b1) g1 + (1 - b1) g2) / (1 - b1^2)
+    b1 = L.actor_optimizer.param_groups[0]["betas"][0]
+    expect = (b1 * (1 - b1) * g1 + (1 - b1) * g2) / (1 - b1 ** 2)
+    torch.testing.assert_close(sac_pegrad.task_ref_ema(L, g2), expect)
+    # a non-finite g_R is left out of the average
+    bad = g1.clone()
+    bad[0] = float("nan")
+    torch.testing.assert_close(sac_pegrad.task_ref_ema(L, bad), expect)
+    assert float(L.gr_ema_n) == 2.0

@@ -178,9 +178,10 @@ def test_same_seed_same_losses(tiny_runs, tmp_path):
             assert a[tag] == b[tag], tag
 
 
-def test_resume_continues_exactly(tmp_path):
+@pytest.mark.parametrize("task_ref", ["minibatch", "ema"])  # ema: its running average is in the checkpoint
+def test_resume_continues_exactly(tmp_path, task_ref):
     full, part = tmp_path / "full", tmp_path / "part"
-    cfg = {**TINY, "total_timesteps": 1300, "learning_starts": 1000, "log_every": 20}
+    cfg = {**TINY, "total_timesteps": 1300, "learning_starts": 1000, "log_every": 20, "task_ref": task_ref}
     sac_pegrad.main(sac_pegrad.Args(**{**cfg, "checkpoint_every": 1100}, run_dir=str(full)))
     sac_pegrad.main(sac_pegrad.Args(**{**cfg, "total_timesteps": 1100}, run_dir=str(part)))
     assert (part / "DONE").exists()
@@ -189,7 +190,8 @@ def test_resume_continues_exactly(tmp_path):
     # the first session's evaluation at the checkpoint step survives the resume
     assert [st for st, _ in scalars(part)["eval/return"]] == [1100, 1300]
     a, b = scalars(full), scalars(part)
-    for tag in ("losses/qf1_loss", "losses/qfe1_loss", "losses/actor_loss", "pegrad/cos_gr_ge"):
+    tags = ("losses/qf1_loss", "losses/qfe1_loss", "losses/actor_loss", "pegrad/cos_gr_ge")
+    for tag in tags + (("pegrad/norm_ref",) if task_ref == "ema" else ()):
         after_a = [(st, v) for st, v in a[tag] if st > 1100]
         after_b = [(st, v) for st, v in b[tag] if st > 1100]
         assert after_a and after_a == after_b, tag
