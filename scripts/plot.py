@@ -20,9 +20,11 @@ evaluation curves use ``eval/return`` and ``eval/energy_per_step`` when a run lo
 the training episodes' ``charts/episodic_return`` and ``charts/episodic_energy_per_step``).
 The selected policy of a run (``--select``) is ``best``: the evaluation with the highest mean
 return, whose energy is the energy measured in that same evaluation (the paper's checkpoint
-choice, ``checkpoints/best.pt``), or ``final``: the last evaluation. Without ``eval/*`` scalars,
-``final`` is the mean of the last ``--last-k`` training episodes and ``best`` the best such
-window. A resumed run may log again from its checkpoint's step: when a run's steps go back,
+choice, ``checkpoints/best.pt``), ``final``: the last evaluation, or ``tail``: the mean return
+and mean energy of the evaluations in the second half of training (the last ceil(n/2) of n; less
+noisy than one evaluation of a run that has not converged). Without ``eval/*`` scalars,
+``final`` is the mean of the last ``--last-k`` training episodes, ``best`` the best such
+window and ``tail`` the mean of the second half of the training episodes. A resumed run may log again from its checkpoint's step: when a run's steps go back,
 what it had logged from that step on is dropped (the resumed session's values win).
 """
 
@@ -150,6 +152,9 @@ def select_point(run: Run, select: str, energy: str, last_k: int) -> tuple[float
         raise PlotError(f"{run.path}: needs {' or '.join(RETURN_TAGS)} and {' or '.join(ENERGY_TAGS[energy])} scalars")
     rtag, rs, rv = r
     etag, es, ev = e
+    if select == "tail":
+        j = len(rv) - (len(rv) + 1) // 2 if rtag.startswith("eval/") else len(rv) // 2
+        return float(rv[j:].mean()), float(_at_steps(es, ev, rs[j:]).mean()), int(rs[-1])
     if rtag.startswith("eval/"):
         i = int(np.argmax(rv)) if select == "best" else len(rv) - 1  # argmax: first best on ties
         return float(rv[i]), float(_at_steps(es, ev, rs[i:i + 1])[0]), int(rs[i])
@@ -451,7 +456,7 @@ def parse_args(argv=None):
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: FIRST_ROOT/figures)")
     ap.add_argument("--tasks", default=None, help="comma-separated tasks to plot (default: all found)")
     ap.add_argument("--methods", default=None, help="comma-separated methods to keep (default: all found)")
-    ap.add_argument("--select", choices=("best", "final"), default="best",
+    ap.add_argument("--select", choices=("best", "final", "tail"), default="best",
                     help="policy of each run for the Pareto plot and the table (default: best)")
     ap.add_argument("--energy", choices=tuple(ENERGY_TAGS), default="per_step",
                     help="energy per step (default) or per episode")

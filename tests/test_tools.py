@@ -611,6 +611,8 @@ def test_plot_curves_and_resumed_runs(tmp_path):
     steps, vals = run.scalars["eval/return"]
     assert steps.tolist() == [0, 200, 400, 600] and vals.tolist() == [1.0, 2.0, 4.0, 6.0]
     assert plot.select_point(run, "best", "per_step", 10) == (6.0, 1.0, 600)
+    # tail: the evaluations of the second half (the last 2 of 4), return and energy averaged
+    assert plot.select_point(run, "tail", "per_step", 10) == (5.0, 1.0, 600)
     # curves of seeds on a common grid, where every seed has data
     r1, r2 = (plot.Run(Path(f"s{i}"), "t", "m", i) for i in (1, 2))
     r1.scalars = {"eval/return": (np.array([0, 100, 200]), np.array([0.0, 10.0, 20.0]))}
