@@ -417,7 +417,39 @@ def scorecard(rows: list[dict], energy_max: float, return_min: float) -> list[st
     return lines
 
 
-def write_tables(rows: list[dict], out: Path, args, written: list[Path]):
+def energy_by_return(runs: list[Run], edges: list[float], energy: str) -> list[str]:
+    """Per task and method, the mean energy of every evaluation (all runs, all steps) whose return
+    falls in each bin of ``edges``: energy at matched return, which a comparison of selected
+    policies confounds with how far each run has learned."""
+    lines = [f"Energy ({energy.replace('_', ' ')}) at matched return: mean over every evaluation of every run "
+             "whose return falls in the bin (number of evaluations in brackets).", ""]
+    bins = list(zip(edges[:-1], edges[1:]))
+    for task in sorted({r.task for r in runs}):
+        lines += [f"**{task}**", "", "| method | " + " | ".join(f"[{a:g}, {b:g})" for a, b in bins) + " |",
+                  "| --- |" + " --- |" * len(bins)]
+        for m in method_order({r.method for r in runs if r.task == task}):
+            rv, ev = [], []
+            for r in runs:
+                if r.task != task or r.method != m:
+                    continue
+                ret, en = _series(r, ("eval/return",)), _series(r, ENERGY_TAGS[energy][:1])
+                if ret is None or en is None:
+                    continue
+                rv.append(ret[2])
+                ev.append(_at_steps(en[1], en[2], ret[1]))
+            if not rv:
+                continue
+            rv, ev = np.concatenate(rv), np.concatenate(ev)
+            cells = []
+            for a, b in bins:
+                sel = (rv >= a) & (rv < b)
+                cells.append(f"{ev[sel].mean():.3g} ({int(sel.sum())})" if sel.any() else "–")
+            lines.append(f"| {method_label(m)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def write_tables(rows: list[dict], out: Path, args, written: list[Path], runs: list[Run]):
     p = out / "summary.csv"
     with open(p, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
@@ -445,6 +477,10 @@ def write_tables(rows: list[dict], out: Path, args, written: list[Path]):
     p = out / "summary.md"
     p.write_text("\n".join(lines) + "\n")
     written.append(p)
+    if args.return_bins:
+        p = out / "energy_by_return.md"
+        p.write_text("\n".join(energy_by_return(runs, args.return_bins, args.energy)))
+        written.append(p)
     return "\n".join(lines)
 
 
@@ -470,7 +506,12 @@ def parse_args(argv=None):
     ap.add_argument("--target", type=float, nargs=2, metavar=("ENERGY_MAX", "RETURN_MIN"), default=None,
                     help="add a score card: tasks where a method uses <= ENERGY_MAX x the reference's energy "
                          "at >= RETURN_MIN x its return (e.g. --target 0.6 0.95)")
+    ap.add_argument("--return-bins", type=float, nargs="+", metavar="EDGE", default=None,
+                    help="also write energy_by_return.md: the mean energy of all evaluations whose return "
+                         "falls in each bin (edges ascending, e.g. 0 300 500 700 1001)")
     args = ap.parse_args(argv)
+    if args.return_bins is not None and (len(args.return_bins) < 2 or sorted(args.return_bins) != args.return_bins):
+        ap.error("--return-bins needs at least two ascending edges")
     for name in ("last_k", "points", "smooth", "n_boot"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -517,7 +558,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     rows = summary_rows(runs, points, args.n_boot)
-    table = write_tables(rows, out, args, written)
+    table = write_tables(rows, out, args, written, runs)
     if not args.no_figures:
         os.environ.setdefault("MPLBACKEND", "Agg")
         import matplotlib

@@ -516,7 +516,7 @@ def read_summary(path: Path) -> dict:
         return {(r["task"], r["method"]): r for r in csv.DictReader(f)}
 
 
-@pytest.mark.parametrize("select", ["best", "final"])
+@pytest.mark.parametrize("select", ["best", "final", "tail"])
 def test_plot_figures_and_table_equal_the_known_values(plot_sweep, tmp_path, select):
     out = tmp_path / "fig"
     p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--select", select, "--n-boot", "2000"])
@@ -534,6 +534,9 @@ def test_plot_figures_and_table_equal_the_known_values(plot_sweep, tmp_path, sel
     def chosen(pts):
         if select == "final":
             return pts[-1][1], pts[-1][2]
+        if select == "tail":  # the last ceil(n/2) evaluations, averaged
+            tail = pts[len(pts) - (len(pts) + 1) // 2:]
+            return np.mean([r for _, r, _ in tail]), np.mean([e for _, _, e in tail])
         i = int(np.argmax([r for _, r, _ in pts]))
         return pts[i][1], pts[i][2]
 
@@ -848,3 +851,19 @@ def test_sweep_named_variants_pin_their_flags(tmp_path):
     i = paper.index("--energy-loss")
     assert paper[i:i + 6] == ["--energy-loss", "paper", "--energy-units", "raw", "--projection", "plain"]
     assert paper[-1] == "--autotune" and "--total-timesteps" in paper
+
+
+def test_plot_energy_at_matched_return(plot_sweep, tmp_path):
+    """--return-bins: every evaluation of every seed, binned by its return (hand-computed)."""
+    out = tmp_path / "bins"
+    sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--no-figures", "--n-boot", "200",
+        "--return-bins", "0", "200", "400"])
+    md = (out / "energy_by_return.md").read_text()
+    walker = md.split("**walker-walk**")[1].split("**")[0]
+    assert "| Base | 9.5 (2) | 12.5 (4) |" in walker
+    assert "| PEGrad | 5 (3) | 6.12 (6) |" in walker
+    assert "| λ=0.1 | 5.5 (2) | 6.25 (4) |" in walker
+    cheetah = md.split("**cheetah-run**")[1]
+    assert "| Base | 2.5 (2) | – |" in cheetah
+    p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--return-bins", "5", "1"], check=False)
+    assert p.returncode == 2 and "ascending" in p.stderr
