@@ -62,7 +62,7 @@ fi
 
 mkdir -p "$dir"/{state,spool,log} || fail "cannot create $dir"
 node="$(hostname -s)"
-cpus="$(nproc)"
+cpus="$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)"  # nproc obeys OMP_NUM_THREADS, which test runs set to 1
 mem_mb="$(awk '/MemTotal/ {print int($2/1024*0.9)}' /proc/meminfo)"
 cat >"$SLURM_CONF" <<CONF
 # Minimal single-node Slurm for PEGrad's tests (written by scripts/ci/start_slurm.sh).
