@@ -846,10 +846,11 @@ def test_sweep_named_variants_pin_their_flags(tmp_path):
     fid = sh(["bash", SWEEP, "--list", "--config", REPO / "scripts" / "sweeps" / "cpu_fidelity.conf",
               "--root", tmp_path / "f", "--seeds", "1", "--", "--autotune"])
     cmds = [shlex.split(ln.split("\t")[1]) for ln in fid.stdout.splitlines()]
-    assert len(cmds) == 4 * 8  # 4 tasks x 8 methods
+    assert len(cmds) == 4 * 11  # 4 tasks x 11 methods
     paper = [c for c in cmds if "pegrad-paper" in c and "cartpole-swingup" in c][0]
     i = paper.index("--energy-loss")
-    assert paper[i:i + 6] == ["--energy-loss", "paper", "--energy-units", "raw", "--projection", "plain"]
+    assert paper[i:i + 10] == ["--energy-loss", "paper", "--energy-units", "raw", "--projection", "plain",
+                               "--energy-grad", "sample", "--task-ref", "minibatch"]
     assert paper[-1] == "--autotune" and "--total-timesteps" in paper
 
 
