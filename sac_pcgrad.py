@@ -17,7 +17,8 @@ rescaling (``pcgrad_project``).
 
 The energy objective's options are those of ``sac_pegrad.py`` (``--energy-loss``,
 ``--energy-units``, ``--projection adam``: here the conflict test and the projection
-both use Adam's preconditioned metric); docs/cpu_fidelity.md has the measurements.
+both use Adam's preconditioned metric, ``--energy-grad``); docs/cpu_fidelity.md has
+the measurements.
 
 Design decisions as in ``sac_pegrad.py``: pessimistic max over the energy twin,
 no entropy term in the energy target, energy critic in units of a constant

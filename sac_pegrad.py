@@ -17,9 +17,12 @@ preconditioner P (``g_R . P g_E_perp = 0``), so the step Adam applies has an
 energy part that leaves L_R unchanged to first order (the plain projection's
 does not: Adam rescales each coordinate). ``--energy-units normalised`` puts
 Q_e / s in L_E (s: the warm-up mean energy per step), which makes the update
-independent of the units energy is measured in. docs/cpu_fidelity.md has the
-measurements behind the defaults; ``--energy-loss paper --energy-units raw
---projection plain`` is the paper's exact form.
+independent of the units energy is measured in. ``--energy-grad mean`` lets the
+energy critic move the policy's mean action only; ``--task-ref ema`` projects g_E
+against, and caps it by, a running average of g_R instead of one minibatch's.
+docs/cpu_fidelity.md has the measurements behind the defaults; ``--energy-loss
+paper --energy-units raw --projection plain --energy-grad sample --task-ref
+minibatch`` is the paper's exact form.
 
     python sac_pegrad.py --env dog-run
     python sac_pegrad.py --env h1-walk --hidden-dim 512
