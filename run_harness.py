@@ -153,8 +153,12 @@ def parse_cli(args_cls, argv=None, validate=None):
 
 
 def _stored_args(args_cls, stored: dict) -> dict:
+    """The stored arguments a resumed run keeps. A flag added after the checkpoint was written
+    takes the value its script ran with before the flag existed (``FORMER_DEFAULTS``, a class
+    attribute of the Args), not today's default: a resumed run never changes algorithm."""
     names = {f.name for f in dataclasses.fields(args_cls)}
-    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in stored.items()
+    former = {k: v for k, v in getattr(args_cls, "FORMER_DEFAULTS", {}).items() if k not in stored}
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in {**stored, **former}.items()
             if k in names and k not in _NEVER_STORED}
 
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -59,6 +59,8 @@ SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
 @dataclass
 class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...: run_harness.RunArgs, SacRunArgs
+    #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
+    FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch"}
     exp_name: str = SCRIPT
     """the name of this experiment (part of the run directory name)"""
 
@@ -97,8 +99,10 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """entropy coefficient: fixed with --no-autotune, else the initial value of the tuned one"""
     autotune: bool = True
     """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
-    # defaults: the paper's form, the only one that met the energy/return bar on a task Base learns in
-    # the CPU fidelity benchmark so far (docs/cpu_fidelity.md; the evidence is still thin)
+    # defaults: the paper's loss, units and projection, with --task-ref ema. In the CPU fidelity
+    # benchmark (4 tasks x 3 seeds, docs/cpu_fidelity.md) ema had a higher return than the paper's
+    # form on all four tasks and used less energy than Base on all four; the paper's form used more on
+    # one. The CIs overlap: it is the evidence so far, not a settled result.
     energy_loss: Literal["paper", "critic"] = "paper"
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
     energy_units: Literal["raw", "normalised"] = "raw"
@@ -108,7 +112,7 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     through the reparameterised action) or `mean` (noise scale detached; docs/cpu_fidelity.md)"""
     projection: Literal["plain", "adam"] = "plain"
     """`plain` (Algorithm 1) or `adam`: orthogonal to g_R and norm-capped in Adam's preconditioned metric"""
-    task_ref: Literal["minibatch", "ema"] = "minibatch"
+    task_ref: Literal["minibatch", "ema"] = "ema"
     """what g_E is projected against and capped by: `minibatch` g_R (the paper) or `ema`, g_R averaged
     over updates with Adam's beta1 (bias-corrected), a less noisy task direction (docs/cpu_fidelity.md)"""
 

@@ -263,8 +263,10 @@ def test_resume_without_total_timesteps_keeps_the_stored_budget(tmp_path):
 def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
     """Runs a sweep started with the old script resume with this one (old RNG keys, no
     'resumable' flag, no fault counters; the checkpoint is rewritten here in the old layout)."""
-    part = tmp_path / "part"
-    sac_pegrad.main(sac_pegrad.Args(**{**TINY, "total_timesteps": 1100}, run_dir=str(part)))
+    import run_harness
+
+    part = tmp_path / "part"  # the old script's behaviour: minibatch reference
+    sac_pegrad.main(sac_pegrad.Args(**{**TINY, "total_timesteps": 1100, "task_ref": "minibatch"}, run_dir=str(part)))
     path = part / "checkpoints" / "last.pt"
     ck = torch.load(path, weights_only=False)
     rng = ck.pop("rng")
@@ -272,6 +274,12 @@ def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
               rng=rng["generators"]["warmup"])
     for k in ("resumable", "skipped_updates", "physics_resets"):
         ck.pop(k)
+    for k in ("task_ref", "energy_grad"):  # flags added later: the old script ran minibatch / sample
+        ck["args"].pop(k)
     torch.save(ck, path)
     sac_pegrad.main(sac_pegrad.Args(resume=str(part), total_timesteps=1200))
     assert (part / "DONE").read_text().strip() == "1200"
+    # it continued with the old reference direction (no norm_ref logged), not today's default ema
+    assert sac_pegrad.Args().task_ref == "ema" and "pegrad/norm_ref" not in scalars(part)
+    args, _ = run_harness.resume_args(sac_pegrad.Args(resume=str(part)), "sac_pegrad")
+    assert args.task_ref == "minibatch" and args.energy_grad == "sample"

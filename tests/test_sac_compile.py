@@ -39,7 +39,7 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     # the non-default actor paths trace too: the Adam metric on SimBa, the mean-only energy path on MLP
     extra = ({"projection": "adam"} if arch == "simba" else {"energy_grad": "mean"}) if name != "sac_lambda" else {}
     if name == "sac_pegrad" and arch == "mlp":
-        extra["task_ref"] = "ema"
+        extra["task_ref"] = "minibatch"  # the paper's reference direction (the default is ema)
     args, L, rb, stats = built(module, arch, autotune, **extra)
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True
