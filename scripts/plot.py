@@ -284,11 +284,13 @@ def _elabel(args) -> str:
     return "energy per step (Σ|τ|)" if args.energy == "per_step" else "energy per episode (Σ|τ|)"
 
 
-def pareto_axes(ax, task: str, task_runs: list[Run], points: dict, args):
+def pareto_axes(ax, task: str, task_runs: list[Run], points: dict, args, palette: list[str] | None = None):
+    """``palette``: the methods whose order fixes the colours (all panels' methods in a grid, so
+    one method has one colour everywhere); default the task's own."""
     methods = method_order({r.method for r in task_runs})
     for m in methods:
         pts = [points[id(r)] for r in task_runs if r.method == m]
-        st = style(m, methods)
+        st = style(m, palette or methods)
         xs = [p[1] for p in pts]
         ys = [p[0] for p in pts]
         ax.scatter(xs, ys, s=st["size"] ** 2 * 0.6, marker=st["marker"], color=st["color"], alpha=0.3,
@@ -310,8 +312,9 @@ def draw_pareto_grid(runs: list[Run], points: dict, args, out: Path, written: li
     rows = math.ceil(len(tasks) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.6 * rows), squeeze=False)
     handles = {}
+    palette = method_order({r.method for r in runs})
     for ax, task in zip(axes.flat, tasks):
-        pareto_axes(ax, task, [r for r in runs if r.task == task], points, args)
+        pareto_axes(ax, task, [r for r in runs if r.task == task], points, args, palette)
         for h, lab in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(lab.split(" (n=")[0], h)
     for ax in list(axes.flat)[len(tasks):]:

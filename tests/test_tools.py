@@ -868,3 +868,27 @@ def test_plot_energy_at_matched_return(plot_sweep, tmp_path):
     assert "| Base | 2.5 (2) | – |" in cheetah
     p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--return-bins", "5", "1"], check=False)
     assert p.returncode == 2 and "ascending" in p.stderr
+
+
+def test_plot_grid_gives_a_method_one_colour_in_every_panel():
+    """The grid's one legend is only right if a variant keeps its colour where another task
+    lacks some method (a per-panel palette shifted the colours)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import plot
+
+    runs = [plot.Run(Path(f"{t}{m}"), t, m, 1) for t, ms in (("a", ("base", "pegrad-x", "pegrad-y")),
+                                                               ("b", ("base", "pegrad-y"))) for m in ms]
+    points = {id(r): (1.0, 1.0, 10) for r in runs}
+    args = plot.parse_args(["x", "--select", "final"])
+    palette = plot.method_order({r.method for r in runs})
+    colours = {}
+    for task in ("a", "b"):
+        fig, ax = plt.subplots()
+        plot.pareto_axes(ax, task, [r for r in runs if r.task == task], points, args, palette)
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            colours.setdefault(lab.split(" (n=")[0], set()).add(tuple(h.get_facecolor()[0]))
+        plt.close(fig)
+    assert all(len(c) == 1 for c in colours.values()), colours
