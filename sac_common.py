@@ -440,6 +440,54 @@ def assign_flat_grad(params, flat: torch.Tensor) -> None:
         i += n
 
 
+class SacLearner:
+    """The networks, optimisers and entropy coefficient of a SAC script (what its update steps
+    change), built from the script's own ``Actor`` and ``Critics``; its checkpoint contents."""
+
+    PARTS = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "a_optimizer")
+
+    def __init__(self, args, obs_dim: int, act_dim: int, device, actor_cls, critics_cls):
+        self.args, self.device = args, device
+        self.actor = actor_cls(obs_dim, act_dim, args).to(device)
+        self.qf = critics_cls(obs_dim, act_dim, args).to(device)
+        self.qf_target = critics_cls(obs_dim, act_dim, args).to(device)
+        self.qf_target.load_state_dict(self.qf.state_dict())
+        self.actor_params = list(self.actor.parameters())
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr)
+        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=args.policy_lr)
+        self.target_entropy = -float(act_dim)
+        self.log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
+                                      requires_grad=True)
+        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+        self.q_params, self.target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
+        # 0-d device tensors updated in place: a captured step reads the current values
+        self.alpha_t = torch.zeros((), device=device)
+        self.energy_scale = torch.ones((), device=device)  # s, set once when learning starts
+        self.skipped = torch.zeros((), dtype=torch.long, device=device)  # updates skipped for a NaN/inf
+        self.refresh_alpha()
+        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
+            adam_init(o)  # the state in place from the start (captured steps update it)
+
+    def refresh_alpha(self) -> None:
+        with torch.no_grad():
+            a = self.log_alpha[0].exp() if self.args.autotune else torch.full_like(self.alpha_t, self.args.alpha)
+            self.alpha_t.copy_(a)
+
+    def alpha(self) -> float:
+        return float(self.alpha_t)
+
+    def state_dict(self) -> dict:
+        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone()}
+
+    def load_state_dict(self, c: dict) -> None:
+        for k in self.PARTS:
+            getattr(self, k).load_state_dict(c[k])
+        self.log_alpha.data.copy_(c["log_alpha"])
+        self.refresh_alpha()
+        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
+            adam_init(o)
+
+
 @dataclasses.dataclass
 class SacRunArgs(run_harness.RunArgs):
     """The flags every SAC script shares beyond :class:`run_harness.RunArgs`: how the update steps run."""

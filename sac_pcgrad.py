@@ -348,51 +348,11 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
 
 
 # ----------------------------------------------------------------------------- training
-class Learner:
-    """The networks, optimisers and entropy coefficient (what the update steps change)."""
-
-    PARTS = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "a_optimizer")
+class Learner(sac_common.SacLearner):
+    """The networks, optimisers and entropy coefficient (sac_common.SacLearner) with this file's nets."""
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device):
-        self.args, self.device = args, device
-        self.actor = Actor(obs_dim, act_dim, args).to(device)
-        self.qf = Critics(obs_dim, act_dim, args).to(device)
-        self.qf_target = Critics(obs_dim, act_dim, args).to(device)
-        self.qf_target.load_state_dict(self.qf.state_dict())
-        self.actor_params = list(self.actor.parameters())
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr)
-        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=args.policy_lr)
-        self.target_entropy = -float(act_dim)
-        self.log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
-                                      requires_grad=True)
-        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
-        self.q_params, self.target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
-        # 0-d device tensors updated in place: a captured step reads the current values
-        self.alpha_t = torch.zeros((), device=device)
-        self.energy_scale = torch.ones((), device=device)  # s, set once when learning starts
-        self.skipped = torch.zeros((), dtype=torch.long, device=device)  # updates skipped for a NaN/inf
-        self.refresh_alpha()
-        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
-            sac_common.adam_init(o)  # the state in place from the start (captured steps update it)
-
-    def refresh_alpha(self) -> None:
-        with torch.no_grad():
-            a = self.log_alpha[0].exp() if self.args.autotune else torch.full_like(self.alpha_t, self.args.alpha)
-            self.alpha_t.copy_(a)
-
-    def alpha(self) -> float:
-        return float(self.alpha_t)
-
-    def state_dict(self) -> dict:
-        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone()}
-
-    def load_state_dict(self, c: dict) -> None:
-        for k in self.PARTS:
-            getattr(self, k).load_state_dict(c[k])
-        self.log_alpha.data.copy_(c["log_alpha"])
-        self.refresh_alpha()
-        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
-            sac_common.adam_init(o)
+        super().__init__(args, obs_dim, act_dim, device, Actor, Critics)
 
 
 def update_critics(L: Learner, data: dict, stats) -> dict:
