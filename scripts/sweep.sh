@@ -38,7 +38,10 @@
 # Each run is one command, e.g.
 #   python3 REPO/sac_lambda.py --env dog-run --seed 1 --exp-name lambda-0.01 --lam 0.01 --run-dir ROOT/dog-run/lambda-0.01/seed1
 # A run whose dir has DONE is skipped; one with checkpoints/last.pt is resumed with
-# "--resume RUN_DIR" in place of "--run-dir RUN_DIR"; the others start. Each run's output is
+# "--resume RUN_DIR" in place of "--run-dir RUN_DIR"; the others start. A finished run is
+# extended instead of skipped when its command asks for more --total-timesteps than its DONE
+# records (DONE holds the final step), so rerunning a sweep with a larger --total-timesteps
+# continues every finished run to the new budget. Each run's output is
 # appended to RUN_DIR.log. Methods: pegrad -> sac_pegrad.py, pcgrad -> sac_pcgrad.py,
 # lambda -> sac_lambda.py --lam X, base -> sac_lambda.py --lam 0 (see below),
 # ppo-M -> ppo_pegrad_go2.py --method M (PPO runs pair with go2-* tasks only, SAC runs with any).
@@ -252,9 +255,27 @@ expand_runs() {
 }
 
 # ----------------------------------------------------------------------------- one run
-# run_state DIR -> done | resume | start
+# budget_of CMD -> the last --total-timesteps value in the command line CMD (digits), or nothing
+budget_of() {
+  local w prev="" out=""
+  eval "local -a words=($1)"
+  for w in "${words[@]}"; do
+    if [[ "$prev" == --total-timesteps ]]; then out="$w"; elif [[ "$w" == --total-timesteps=* ]]; then out="${w#*=}"; fi
+    prev="$w"
+  done
+  out="${out//_/}"
+  [[ "$out" =~ ^[0-9]+$ ]] && echo "$out"
+}
+
+# run_state DIR [CMD] -> done | extend | resume | start. A finished run is extended (resumed from
+# last.pt) when CMD asks for more --total-timesteps than the step its DONE records.
 run_state() {
-  if [[ -e "$1/DONE" ]]; then echo "done"
+  if [[ -e "$1/DONE" ]]; then
+    local want done_at
+    want="$(budget_of "${2:-}")"; done_at="$(head -n 1 "$1/DONE" 2>/dev/null | tr -d '[:space:]')"
+    if [[ -n "$want" && "$done_at" =~ ^[0-9]+$ && -f "$1/checkpoints/last.pt" ]] && (( want > done_at )); then
+      echo extend
+    else echo "done"; fi
   elif [[ -f "$1/checkpoints/last.pt" ]]; then echo resume
   else echo start; fi
 }
@@ -262,8 +283,8 @@ run_state() {
 # full_cmd BASE DIR -> CMD array: the command this run executes now
 full_cmd() {
   eval "CMD=($1)"
-  case "$(run_state "$2")" in
-    resume) CMD+=(--resume "$2") ;;
+  case "$(run_state "$2" "$1")" in
+    resume|extend) CMD+=(--resume "$2") ;;
     *) CMD+=(--run-dir "$2") ;;
   esac
 }
@@ -272,7 +293,7 @@ full_cmd() {
 # with "exec", replace this shell by the run (the Slurm array task: signals reach it directly).
 exec_run() {
   local base="$1" dir="$2" how="${3:-}" state
-  state="$(run_state "$dir")"
+  state="$(run_state "$dir" "$base")"
   if [[ "$state" == "done" ]]; then echo "sweep.sh: skip (DONE) $dir"; return 0; fi
   full_cmd "$base" "$dir"
   mkdir -p "$(dirname "$dir")"
@@ -290,7 +311,7 @@ if [[ "$MODE" == exec ]]; then
   line="$(sed -n "$((EXEC_INDEX + 1))p" "$EXEC_LIST")"
   [[ -n "$line" ]] || die "no run $EXEC_INDEX in $EXEC_LIST"
   dir="${line%%$'\t'*}" base="${line#*$'\t'}"
-  echo "sweep.sh: array task $EXEC_INDEX -> $dir ($(run_state "$dir"))"
+  echo "sweep.sh: array task $EXEC_INDEX -> $dir ($(run_state "$dir" "$base"))"
   exec_run "$base" "$dir" exec
 fi
 
@@ -303,7 +324,7 @@ case "$MODE" in
     exit 0 ;;
   dry)
     for ((i = 0; i < N; i++)); do
-      if [[ "$(run_state "${RUN_DIRS[i]}")" == "done" ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
+      if [[ "$(run_state "${RUN_DIRS[i]}" "${RUN_CMDS[i]}")" == "done" ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
       full_cmd "${RUN_CMDS[i]}" "${RUN_DIRS[i]}"
       printf '%s\n' "$(printf '%q ' "${CMD[@]}" | sed 's/ $//')"
     done
@@ -316,7 +337,7 @@ case "$MODE" in
     : >"$jobdir/runs.tsv"
     k=0
     for ((i = 0; i < N; i++)); do
-      if [[ "$(run_state "${RUN_DIRS[i]}")" == "done" ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
+      if [[ "$(run_state "${RUN_DIRS[i]}" "${RUN_CMDS[i]}")" == "done" ]]; then echo "# skip (DONE): ${RUN_DIRS[i]}"; continue; fi
       printf '%s\t%s\n' "${RUN_DIRS[i]}" "${RUN_CMDS[i]% }" >>"$jobdir/runs.tsv"; k=$((k + 1))
     done
     if (( k == 0 )); then echo "sweep.sh: every run is DONE, nothing to submit"; rm -rf "$jobdir"; exit 0; fi
@@ -391,7 +412,7 @@ reap() {  # wait until at least one run has ended, and record the ones that have
 
 for ((i = 0; i < N; i++)); do
   dir="${RUN_DIRS[i]}"
-  state="$(run_state "$dir")"
+  state="$(run_state "$dir" "${RUN_CMDS[i]}")"
   if [[ "$state" == "done" ]]; then echo "sweep.sh: skip (DONE) $dir"; skipped=$((skipped + 1)); continue; fi
   while (( ${#PID_DIR[@]} >= JOBS )); do reap; done
   echo "sweep.sh: $state $dir"

@@ -286,6 +286,31 @@ def test_sweep_local_pool_bounds_parallelism_skips_done_and_resumes(tmp_path, co
     assert all(len(calls(d)) == 2 for d in dirs)
 
 
+def test_sweep_extends_finished_runs_to_a_larger_budget(tmp_path, contract_scripts):
+    root = tmp_path / "sw"
+    base = ["bash", SWEEP, "--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1,2,3,4",
+            "--root", root, "--python", PY, "--script-dir", contract_scripts, "--jobs", "1"]
+    d = {s: root / "cartpole-balance" / "pegrad" / f"seed{s}" for s in (1, 2, 3, 4)}
+    for s, done in ((1, "50000\n"), (2, "100000\n"), (3, ""), (4, "50000\n")):
+        (d[s] / "checkpoints").mkdir(parents=True)
+        (d[s] / "DONE").write_text(done)
+        if s != 4:  # seed 4 finished but lost its checkpoint: nothing to extend from
+            (d[s] / "checkpoints" / "last.pt").write_text("step")
+    # the same budget (or none given): every finished run is skipped
+    for extra in ([], ["--total-timesteps", "50000"]):
+        p = sh([*base, *extra])
+        assert "0 run(s) executed, 4 skipped (DONE), 0 failed" in p.stdout
+    dry = sh([*base, "--total-timesteps", "100000", "--dry-run"]).stdout
+    assert f"--resume {d[1]}" in dry and f"# skip (DONE): {d[2]}" in dry
+    # a larger budget: only the run whose DONE records fewer steps (and has last.pt) is resumed
+    p = sh([*base, "--total-timesteps", "100000"])
+    assert "1 run(s) executed, 3 skipped (DONE), 0 failed" in p.stdout and f"sweep.sh: extend {d[1]}" in p.stdout
+    c = calls(d[1])
+    assert [x["mode"] for x in c] == ["resume", "end"]
+    assert c[0]["argv"][-2:] == ["--resume", str(d[1])] and "100000" in c[0]["argv"]
+    assert all(not calls(d[s]) for s in (2, 3, 4))
+
+
 def test_sweep_local_pool_runs_in_parallel_and_reports_failures(tmp_path, contract_scripts):
     root = tmp_path / "sw"
     env = dict(ENV, FAKE_TRAIN_SECONDS="1.0", FAKE_FAIL_SEED="2")
