@@ -100,9 +100,11 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     autotune: bool = True
     """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
     # defaults: the paper's loss, units and projection, with --task-ref ema. In the CPU fidelity
-    # benchmark (4 tasks x 3 seeds, docs/cpu_fidelity.md) ema had a higher return than the paper's
-    # form on all four tasks and used less energy than Base on all four; the paper's form used more on
-    # one. The CIs overlap: it is the evidence so far, not a settled result.
+    # benchmark (4 tasks x 3 seeds, at 50k and at 100k steps, docs/cpu_fidelity.md) ema used less
+    # energy than Base on all four tasks at both budgets (-16 to -57 % at 100k) at 0.93-1.13x its
+    # return, and met the target on 2 tasks against the paper form's 1; the paper's form lost a
+    # third of Base's return on two tasks at 100k. The CIs overlap: the evidence so far, not a
+    # settled result.
     energy_loss: Literal["paper", "critic"] = "paper"
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
     energy_units: Literal["raw", "normalised"] = "raw"

@@ -876,7 +876,7 @@ def test_sweep_named_variants_pin_their_flags(tmp_path):
     i = paper.index("--energy-loss")
     assert paper[i:i + 10] == ["--energy-loss", "paper", "--energy-units", "raw", "--projection", "plain",
                                "--energy-grad", "sample", "--task-ref", "minibatch"]
-    assert paper[-1] == "--autotune" and "--total-timesteps" in paper
+    assert paper[-1] == "--autotune" and paper[paper.index("--total-timesteps") + 1] == "100000"  # the 100k protocol
 
 
 def test_plot_energy_at_matched_return(plot_sweep, tmp_path):
