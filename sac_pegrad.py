@@ -99,12 +99,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """entropy coefficient: fixed with --no-autotune, else the initial value of the tuned one"""
     autotune: bool = True
     """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
-    # defaults: the paper's loss, units and projection, with --task-ref ema. In the CPU fidelity
-    # benchmark (4 tasks x 3 seeds, at 50k and at 100k steps, docs/cpu_fidelity.md) ema used less
-    # energy than Base on all four tasks at both budgets (-16 to -57 % at 100k) at 0.93-1.13x its
-    # return, and met the target on 2 tasks against the paper form's 1; the paper's form lost a
-    # third of Base's return on two tasks at 100k. The CIs overlap: the evidence so far, not a
-    # settled result.
+    # defaults: the paper's loss, units and projection, with --task-ref ema: in the CPU fidelity
+    # benchmark it used less energy than Base on every task at a return closer to Base's than the
+    # paper's form (the numbers: README, "PEGrad's default"; the runs: docs/cpu_fidelity.md).
     energy_loss: Literal["paper", "critic"] = "paper"
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
     energy_units: Literal["raw", "normalised"] = "raw"
