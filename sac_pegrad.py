@@ -60,7 +60,7 @@ SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 @dataclass
 class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...: run_harness.RunArgs, SacRunArgs
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
-    FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch"}
+    FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref"}
     exp_name: str = SCRIPT
     """the name of this experiment (part of the run directory name)"""
 
@@ -114,6 +114,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     task_ref: Literal["minibatch", "ema"] = "ema"
     """what g_E is projected against and capped by: `minibatch` g_R (the paper) or `ema`, g_R averaged
     over updates with Adam's beta1 (bias-corrected), a less noisy task direction (docs/cpu_fidelity.md)"""
+    energy_cap: Literal["ref", "task"] = "ref"
+    """what ||g_E_perp|| is capped by: `ref`, the norm of the direction it is projected against (--task-ref),
+    or `task`, this minibatch's ||g_R|| (Algorithm 1's bound whatever --task-ref); equal with minibatch"""
 
     # networks
     arch: Literal["simba", "mlp"] = "simba"
@@ -149,7 +152,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 # ----------------------------------------------------------------------------- projection
 def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor | None = None,
-                   ref: torch.Tensor | None = None, eps: float = 1e-300):
+                   ref: torch.Tensor | None = None, cap_by_task: bool = False, eps: float = 1e-300):
     """PEGrad (Algorithm 1) on two flat gradients; returns ``(update, stats)``.
 
     ``g_E_perp = g_E - (g_R.g_E / g_R.g_R) g_R``; if ``||g_E_perp|| > ||g_R||`` it is
@@ -167,6 +170,8 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
     ``ref`` (flat; ``--task-ref ema``): the task direction g_E is projected against and
     capped by, in place of g_R itself: ``g_E_perp`` is orthogonal to ``ref`` and
     ``||g_E_perp|| <= ||ref||``; ``update = g_R + g_E_perp``. ``None``: g_R (the paper's).
+    ``cap_by_task`` (``--energy-cap task``): the cap is ``||g_R||`` (in the metric) even when
+    ``ref`` is given, so ``ref`` sets only the direction.
 
     Zero gradients: ``g_R = 0`` gives ``update = 0`` (the norm bound
     ``||g_E_perp|| <= ||g_R|| = 0`` leaves no room for an energy step); ``g_E = 0``
@@ -190,6 +195,8 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
     perp.addcmul_(d, -m_de / m_dd.clamp_min(eps))  # zero coefficient when the direction is 0
     n_p_euc = torch.linalg.vector_norm(perp)
     n_r, n_p = (dd.sqrt(), n_p_euc) if precond is None else (m_dd.sqrt(), (perp * p @ perp).sqrt())
+    if cap_by_task and ref is not None:  # the cap is ||g_R|| (in the metric), not ||ref||
+        n_r = rr.sqrt() if precond is None else (p * r @ r).sqrt()
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
     update = r.addcmul_(perp, scale)
     stats = {
@@ -443,7 +450,7 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
                                                      args.energy_loss, args.energy_units, parts, args.energy_grad)
     precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
     ref = task_ref_ema(L, g_r) if args.task_ref == "ema" else None
-    update, st = pegrad_project(g_r, g_e, precond, ref)
+    update, st = pegrad_project(g_r, g_e, precond, ref, cap_by_task=args.energy_cap == "task")
     if diagnose:
         st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts))
     grads = unflatten(L.actor_params, update)

@@ -236,6 +236,44 @@ def test_pegrad_reference_special_cases():
     torch.testing.assert_close(update, g_r)
 
 
+@settings(max_examples=200, deadline=None)
+@given(grad_pair(), grad_pair(), st.booleans())
+def test_energy_cap_task_keeps_the_reference_direction_with_the_task_norm(pair, pair2, adam):
+    """--energy-cap task: g_E_perp is the ref projection (same direction as with the ref cap),
+    its norm capped by ||g_R|| (in Adam's metric with --projection adam), not by ||ref||."""
+    g_r, g_e = pair
+    n = g_r.numel()
+    ref = pair2[0][:n] if pair2[0].numel() >= n else torch.cat([pair2[0], torch.zeros(n - pair2[0].numel())])
+    p = (torch.rand(n, generator=torch.Generator().manual_seed(n)) + 0.1).to(g_r.dtype) if adam else None
+    up_t, st_t = sac_pegrad.pegrad_project(g_r, g_e, p, ref, cap_by_task=True)
+    up_r, _ = sac_pegrad.pegrad_project(g_r, g_e, p, ref)
+    assert torch.isfinite(up_t).all() and all(torch.isfinite(v).all() for v in st_t.values())
+    perp_t, perp_r = up_t.double() - g_r.double(), up_r.double() - g_r.double()
+    w = torch.ones(n, dtype=torch.float64) if p is None else p.double()
+    norm_w = lambda x: float((x * w @ x).sqrt())
+    slack = 1e-6 * norm64(g_r) * float(w.max().sqrt()) + 1e-30
+    assert norm_w(perp_t) <= norm_w(g_r.double()) * (1 + 1e-5) + slack  # the task cap
+    # the same direction as the ref-capped step: parallel, and never shorter
+    nt, nr = norm64(perp_t.float()), norm64(perp_r.float())
+    if nt > 1e3 * slack and nr > 1e3 * slack:
+        assert float(perp_t @ perp_r) >= (1 - 1e-4) * nt * nr
+    # without a reference the flag changes nothing (Algorithm 1)
+    assert torch.equal(sac_pegrad.pegrad_project(g_r, g_e, p, cap_by_task=True)[0], sac_pegrad.pegrad_project(g_r, g_e, p)[0])
+
+
+def test_energy_cap_task_special_case():
+    """Hand-computed: ref orthogonal to g_E keeps g_E whole; capped at ||g_R|| = 1 it becomes
+    (0.6, 0.8), where the ref cap (||ref|| = 0.5) gives (0.3, 0.4)."""
+    g_r, g_e, ref = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 3.0, 4.0]), torch.tensor([0.5, 0.0, 0.0])
+    update, stats = sac_pegrad.pegrad_project(g_r, g_e, ref=ref, cap_by_task=True)
+    torch.testing.assert_close(update, torch.tensor([1.0, 0.6, 0.8]))
+    assert float(stats["rescaled"]) == 1.0 and float(stats["norm_ge_perp"]) == pytest.approx(1.0)
+    # a g_E shorter than ||g_R|| but longer than ||ref|| is left whole by the task cap
+    update, stats = sac_pegrad.pegrad_project(g_r, 0.15 * g_e, ref=ref, cap_by_task=True)
+    torch.testing.assert_close(update, torch.tensor([1.0, 0.45, 0.6]))
+    assert float(stats["rescaled"]) == 0.0
+
+
 def test_task_ref_ema_is_the_bias_corrected_average():
     args = sac_pegrad.Args(arch="mlp", hidden_dim=8, task_ref="ema", cuda=False)
     L = sac_pegrad.Learner(args, 3, 2, "cpu")

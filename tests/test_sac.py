@@ -197,6 +197,21 @@ def test_resume_continues_exactly(tmp_path, task_ref):
         assert after_a and after_a == after_b, tag
 
 
+@pytest.mark.parametrize("cap", ["ref", "task"])
+def test_energy_cap_reaches_the_update(tmp_path, cap):
+    """--task-ref ema: with --energy-cap ref the logged energy step never exceeds ||ref||; with
+    task it is bounded by ||g_R|| instead, and exceeds ||ref|| where ||ref|| < ||g_R||."""
+    cfg = {**TINY, "total_timesteps": 1100, "learning_starts": 1000, "log_every": 2, "task_ref": "ema", "energy_cap": cap}
+    sac_pegrad.main(sac_pegrad.Args(**cfg, run_dir=str(tmp_path)))
+    s = scalars(tmp_path)
+    perp, ref, gr = (np.array([v for _, v in s[f"pegrad/{k}"]]) for k in ("norm_ge_perp", "norm_ref", "norm_gr"))
+    assert len(perp) >= 20
+    if cap == "ref":
+        assert (perp <= ref * (1 + 1e-5)).all()
+    else:
+        assert (perp <= gr * (1 + 1e-5)).all() and (perp > ref * 1.01).mean() > 0.5
+
+
 def test_interrupted_checkpoint_write_keeps_previous(tmp_path, monkeypatch):
     import run_harness  # every script saves through it
 
@@ -274,7 +289,7 @@ def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
               rng=rng["generators"]["warmup"])
     for k in ("resumable", "skipped_updates", "physics_resets"):
         ck.pop(k)
-    for k in ("task_ref", "energy_grad"):  # flags added later: the old script ran minibatch / sample
+    for k in ("task_ref", "energy_grad", "energy_cap"):  # flags added later: the old script ran minibatch / sample / ref
         ck["args"].pop(k)
     torch.save(ck, path)
     sac_pegrad.main(sac_pegrad.Args(resume=str(part), total_timesteps=1200))
@@ -282,4 +297,4 @@ def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
     # it continued with the old reference direction (no norm_ref logged), not today's default ema
     assert sac_pegrad.Args().task_ref == "ema" and "pegrad/norm_ref" not in scalars(part)
     args, _ = run_harness.resume_args(sac_pegrad.Args(resume=str(part)), "sac_pegrad")
-    assert args.task_ref == "minibatch" and args.energy_grad == "sample"
+    assert args.task_ref == "minibatch" and args.energy_grad == "sample" and args.energy_cap == "ref"

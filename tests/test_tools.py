@@ -871,7 +871,12 @@ def test_sweep_named_variants_pin_their_flags(tmp_path):
     fid = sh(["bash", SWEEP, "--list", "--config", REPO / "scripts" / "sweeps" / "cpu_fidelity.conf",
               "--root", tmp_path / "f", "--seeds", "1", "--", "--autotune"])
     cmds = [shlex.split(ln.split("\t")[1]) for ln in fid.stdout.splitlines()]
-    assert len(cmds) == 4 * 11  # 4 tasks x 11 methods
+    assert len(cmds) == 4 * 12  # 4 tasks x 12 methods
+    # every PEGrad variant pins its energy options (--energy-cap matters only with --task-ref ema)
+    for c in (c for c in cmds if c[1].endswith("sac_pegrad.py")):
+        need = ["--energy-loss", "--energy-units", "--projection", "--energy-grad", "--task-ref"]
+        need += ["--energy-cap"] if c[c.index("--task-ref") + 1] == "ema" else []
+        assert all(f in c for f in need), c
     paper = [c for c in cmds if "pegrad-paper" in c and "cartpole-swingup" in c][0]
     i = paper.index("--energy-loss")
     assert paper[i:i + 10] == ["--energy-loss", "paper", "--energy-units", "raw", "--projection", "plain",
