@@ -319,18 +319,21 @@ def adam_moments(opt: torch.optim.Adam, params):
     return m, v, step  # float64 step: beta ** t in float32 would be off by ~1e-7, visible in 1 - beta2 ** t
 
 
-def adam_step(opt: torch.optim.Adam, params, grad: torch.Tensor) -> torch.Tensor:
-    """The flat parameter change Adam's next ``step()`` would apply for ``grad`` (nothing is applied)."""
+def adam_step(opt: torch.optim.Adam, params, grad: torch.Tensor, v_grad: torch.Tensor | None = None) -> torch.Tensor:
+    """The flat parameter change Adam's next ``step()`` would apply for ``grad`` (nothing is applied);
+    ``v_grad``: the gradient whose square enters the second moment (default ``grad``; see :func:`adam_apply`)."""
     g = opt.param_groups[0]
     (beta1, beta2), eps, lr = g["betas"], g["eps"], g["lr"]
     m, v, step = adam_moments(opt, params)
     t = step + 1
+    vg = grad if v_grad is None else v_grad
     m = beta1 * m + (1 - beta1) * grad
-    v = beta2 * v + (1 - beta2) * grad * grad
+    v = beta2 * v + (1 - beta2) * vg * vg
     return -lr * (m / (1 - beta1 ** t)) / ((v / (1 - beta2 ** t)).sqrt() + eps)
 
 
-def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, eps: float = 1e-30) -> dict:
+def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, v_grad: torch.Tensor | None = None,
+                     eps: float = 1e-30) -> dict:
     """What the optimiser actually does with ``update``: first-order effects of its applied step.
 
     The energy part of the step is ``d_E = step(update) - step(g_R)`` from the same Adam state
@@ -340,11 +343,12 @@ def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, eps: float = 1e
     ``energy_raises_LE`` (``dLE_energy > 0``: the energy step does not descend L_E) and
     ``energy_moves_LR`` (``|dLR_energy| > 0.1 |dLR_task|``). Gradient parts (from
     ``actor_gradients(parts=...)``): ``norm_ge_entropy`` = ||alpha grad log pi||,
-    ``norm_ge_critic`` = ||c grad Q_e||, ``cos_ge_parts`` their cosine.
+    ``norm_ge_critic`` = ||c grad Q_e||, ``cos_ge_parts`` their cosine. ``v_grad``: what the
+    optimiser's second moment is updated with (``--second-moment task``: g_R; default ``update``).
     """
     d = lambda x, y: (x.double() @ y.double())  # noqa: E731
     d_task = adam_step(opt, params, g_r)
-    d_e = adam_step(opt, params, update) - d_task
+    d_e = adam_step(opt, params, update, v_grad) - d_task
     dlr_e, dle_e, dlr_t = d(g_r, d_e), d(g_e, d_e), d(g_r, d_task)
     h, c = parts["entropy"], parts["energy_critic"]
     nh, nc = d(h, h).sqrt(), d(c, c).sqrt()
@@ -394,7 +398,7 @@ def all_finite(tensors, loss=None) -> torch.Tensor:
 
 
 @torch.no_grad()
-def adam_apply(opt: torch.optim.Adam, params, grads, ok: torch.Tensor) -> None:
+def adam_apply(opt: torch.optim.Adam, params, grads, ok: torch.Tensor, v_grads=None) -> None:
     """``opt``'s Adam step (single group, no weight decay / amsgrad) for ``grads``, taken only
     where ``ok`` (0-d bool): otherwise weights, moments and step count stay bit for bit (what
     :func:`run_harness.step_if_finite` does, without its host sync: a NaN/inf loss or gradient
@@ -402,19 +406,22 @@ def adam_apply(opt: torch.optim.Adam, params, grads, ok: torch.Tensor) -> None:
     with ``torch.compile(fullgraph=True)`` and can be captured; the state is ``opt``'s own, so
     its ``state_dict`` and :func:`adam_step` see every step. The arithmetic is Adam's
     (``m = b1 m + (1 - b1) g``, ``v = b2 v + (1 - b2) g^2``, ``p -= lr m_hat / (sqrt(v_hat) +
-    eps)``), rounded in a different order than ``torch.optim.Adam`` (last-bit differences)."""
+    eps)``), rounded in a different order than ``torch.optim.Adam`` (last-bit differences).
+    ``v_grads`` (default ``grads``): the gradients whose squares update ``v``, i.e. set the
+    per-coordinate step size (sac_pegrad's ``--second-moment task`` passes g_R alone)."""
     g = opt.param_groups[0]
     (b1, b2), eps, lr = g["betas"], g["eps"], g["lr"]
     st = [opt.state[p] for p in params]
     m, v, steps = [s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st]
     okf = ok.to(m[0].dtype)
     grads = [torch.where(ok, x, 0.0) for x in grads]  # zero where skipped: then (1 - b) g = 0 exactly
+    v_grads = grads if v_grads is None else [torch.where(ok, x, 0.0) for x in v_grads]
     torch._foreach_add_(steps, okf)
     t = steps[0].to(torch.float64).clamp_min(1.0)  # bias corrections in float64, as Adam's Python floats
     torch._foreach_mul_(m, 1 - (1 - b1) * okf)  # b1 where stepping, 1 where skipped
     torch._foreach_add_(m, grads, alpha=1 - b1)
     torch._foreach_mul_(v, 1 - (1 - b2) * okf)
-    torch._foreach_addcmul_(v, grads, grads, value=1 - b2)
+    torch._foreach_addcmul_(v, v_grads, v_grads, value=1 - b2)
     denom = torch._foreach_sqrt(v)
     torch._foreach_div_(denom, (1 - b2 ** t).sqrt().to(okf.dtype))
     torch._foreach_add_(denom, eps)

@@ -19,7 +19,9 @@ does not: Adam rescales each coordinate). ``--energy-units normalised`` puts
 Q_e / s in L_E (s: the warm-up mean energy per step), which makes the update
 independent of the units energy is measured in. ``--energy-grad mean`` lets the
 energy critic move the policy's mean action only; ``--task-ref ema`` projects g_E
-against, and caps it by, a running average of g_R instead of one minibatch's.
+against, and caps it by, a running average of g_R instead of one minibatch's (``--energy-cap task``
+keeps Algorithm 1's cap, ||g_R||); ``--second-moment task`` estimates Adam's per-coordinate step
+size from g_R alone, so that the energy part does not shrink the task's step.
 docs/cpu_fidelity.md has the measurements behind the defaults; ``--energy-loss
 paper --energy-units raw --projection plain --energy-grad sample --task-ref
 minibatch`` is the paper's exact form.
@@ -60,7 +62,7 @@ SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 @dataclass
 class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...: run_harness.RunArgs, SacRunArgs
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
-    FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref"}
+    FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref", "second_moment": "update"}
     exp_name: str = SCRIPT
     """the name of this experiment (part of the run directory name)"""
 
@@ -117,6 +119,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     energy_cap: Literal["ref", "task"] = "ref"
     """what ||g_E_perp|| is capped by: `ref`, the norm of the direction it is projected against (--task-ref),
     or `task`, this minibatch's ||g_R|| (Algorithm 1's bound whatever --task-ref); equal with minibatch"""
+    second_moment: Literal["update", "task"] = "update"
+    """what Adam's second moment (its per-coordinate step size) is estimated from: `update`, g_R + g_E_perp
+    (the paper: Adam sees one gradient), or `task`, g_R alone, so the energy part does not shrink the task step"""
 
     # networks
     arch: Literal["simba", "mlp"] = "simba"
@@ -451,11 +456,13 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
     ref = task_ref_ema(L, g_r) if args.task_ref == "ema" else None
     update, st = pegrad_project(g_r, g_e, precond, ref, cap_by_task=args.energy_cap == "task")
+    v_grad = g_r if args.second_moment == "task" else None  # what Adam's per-coordinate step size comes from
     if diagnose:
-        st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts))
+        st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts, v_grad))
     grads = unflatten(L.actor_params, update)
     ok = sac_common.all_finite(grads)
-    sac_common.adam_apply(L.actor_optimizer, L.actor_params, grads, ok)
+    sac_common.adam_apply(L.actor_optimizer, L.actor_params, grads, ok,
+                          None if v_grad is None else unflatten(L.actor_params, v_grad))
     if args.autotune:
         alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
         grad_alpha = torch.autograd.grad(alpha_loss, [L.log_alpha])

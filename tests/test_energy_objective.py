@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import sac_common
 import sac_pcgrad
 import sac_pegrad
 from tests.test_sac import real_minibatch  # the same cheetah-run minibatch as the gradient tests
@@ -186,3 +187,70 @@ def test_energy_grad_mean_reaches_the_mean_only(name, energy_loss):
     std_part = slice(start, start + n_std)
     assert float(parts["energy_critic"][std_part].abs().max()) == 0.0
     assert float(out["sample"][1]["energy_critic"][std_part].abs().max()) > 1e-8
+
+
+def test_second_moment_task_keeps_the_task_step():
+    """--second-moment task: Adam's v comes from g_R alone, so after many updates g_R + g_E_perp
+    the task step is the one an optimiser fed g_R alone would take; with the default (v from the
+    whole update) an energy part as large as g_R shrinks it. adam_step predicts adam_apply."""
+    torch.manual_seed(0)
+    n, k = 40, 200
+    p0 = torch.randn(n, dtype=torch.float64)
+    gs = [torch.randn(n, dtype=torch.float64) for _ in range(k)]
+    es = []
+    for g in gs:  # an energy part orthogonal to g_R with ||g_E_perp|| = ||g_R|| (the cap binding)
+        e = torch.randn(n, dtype=torch.float64)
+        e -= (e @ g) / (g @ g) * g
+        es.append(e * g.norm() / e.norm())
+
+    def warmed(kind):
+        p = p0.clone().requires_grad_(True)
+        opt = torch.optim.Adam([p], lr=1e-3)
+        sac_common.adam_init(opt)
+        ok = torch.tensor(True)
+        for g, e in zip(gs, es):
+            upd = g if kind == "task-only" else g + e
+            sac_common.adam_apply(opt, [p], [upd], ok, [g] if kind == "task" else None)
+        return p, opt
+
+    p_ref, o_ref = warmed("task-only")
+    steps = {}
+    for kind in ("task", "update"):
+        p, opt = warmed(kind)
+        v = opt.state[p]["exp_avg_sq"]
+        if kind == "task":
+            torch.testing.assert_close(v, o_ref.state[p_ref]["exp_avg_sq"], rtol=1e-12, atol=0)
+        g, e = torch.randn(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+        steps[kind] = sac_common.adam_step(opt, [p], g, g if kind == "task" else None)
+        # the diagnostics' model of the step is the step adam_apply takes
+        before = p.detach().clone()
+        vg = [g] if kind == "task" else None
+        sac_common.adam_apply(opt, [p], [g + e], torch.tensor(True), vg)
+        torch.testing.assert_close(p.detach() - before, steps[kind], rtol=1e-10, atol=1e-15)
+    ratio = float(steps["update"].norm() / steps["task"].norm())
+    assert ratio < 0.8, ratio  # measured ~0.71 = 1/sqrt(2): v doubled by the energy part
+
+
+def test_second_moment_flag_reaches_the_optimiser(monkeypatch):
+    """update_actor hands g_R to adam_apply as the second-moment gradient with --second-moment
+    task, and nothing (the update itself) with update."""
+    from tests.test_sac_compile import built
+
+    seen = {}
+    real = sac_common.adam_apply
+
+    def spy(opt, params, grads, ok, v_grads=None):
+        if params is L.actor_params:
+            seen["v"] = None if v_grads is None else torch.cat([x.reshape(-1) for x in v_grads]).clone()
+            seen["update"] = torch.cat([x.reshape(-1) for x in grads]).clone()
+        return real(opt, params, grads, ok, v_grads)
+
+    monkeypatch.setattr(sac_common, "adam_apply", spy)
+    for kind in ("update", "task"):
+        args, L, rb, stats = built(sac_pegrad, "mlp", True, second_moment=kind, energy_cap="task")
+        out = sac_pegrad.update_actor(L, rb.sample(args.batch_size), stats, diagnose=False)
+        if kind == "update":
+            assert seen["v"] is None
+        else:  # g_R: its norm is the logged one, and it is not the update (which has an energy part)
+            assert float(seen["v"].norm()) == pytest.approx(float(out["pegrad/norm_gr"]), rel=1e-5)
+            assert float((seen["update"] - seen["v"]).norm()) > 1e-3 * float(seen["v"].norm())

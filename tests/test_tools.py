@@ -871,7 +871,7 @@ def test_sweep_named_variants_pin_their_flags(tmp_path):
     fid = sh(["bash", SWEEP, "--list", "--config", REPO / "scripts" / "sweeps" / "cpu_fidelity.conf",
               "--root", tmp_path / "f", "--seeds", "1", "--", "--autotune"])
     cmds = [shlex.split(ln.split("\t")[1]) for ln in fid.stdout.splitlines()]
-    assert len(cmds) == 4 * 12  # 4 tasks x 12 methods
+    assert len(cmds) == 4 * 13  # 4 tasks x 13 methods
     # every PEGrad variant pins its energy options (--energy-cap matters only with --task-ref ema)
     for c in (c for c in cmds if c[1].endswith("sac_pegrad.py")):
         need = ["--energy-loss", "--energy-units", "--projection", "--energy-grad", "--task-ref"]

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole CPU fidelity benchmark (docs/cpu_fidelity.md) at the config's budget (100k steps) in
 # priority order, seed-major: Base, the default PEGrad (pegrad-ema), the paper's form and the
-# ema direction with the task cap (pegrad-ema-taskcap) first,
+# ema direction with the task cap (pegrad-ema-taskcap, and -vtask) first,
 # then the other PEGrad forms, lambda and PCGrad+, the extra variants, the fixed-alpha root and
 # the x100 root. Finished runs are skipped and interrupted ones resumed, so running it again
 # continues where it stopped. A root of finished 50k runs copied to ROOT/100k/autotune is
@@ -11,7 +11,7 @@ set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
 C=scripts/sweeps/cpu_fidelity.conf
 R="${1:-runs/cpu_fidelity}/100k"
-CORE=base,pegrad-ema,pegrad-paper,pegrad-ema-taskcap
+CORE=base,pegrad-ema,pegrad-paper,pegrad-ema-taskcap,pegrad-ema-taskcap-vtask
 A=pegrad-critic,pegrad-adam
 B=lambda,pcgrad-paper
 sweep() { nice -n 10 scripts/sweep.sh --config "$C" "$@"; }
