@@ -40,6 +40,8 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     extra = ({"projection": "adam"} if arch == "simba" else {"energy_grad": "mean"}) if name != "sac_lambda" else {}
     if name == "sac_pegrad" and arch == "mlp":
         extra["task_ref"] = "minibatch"  # the paper's reference direction (the default is ema)
+    if name == "sac_pegrad" and arch == "simba":  # the task cap and the g_R-only second moment trace too
+        extra.update(energy_cap="task", second_moment="task")
     args, L, rb, stats = built(module, arch, autotune, **extra)
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True
