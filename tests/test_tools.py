@@ -874,7 +874,7 @@ def test_sweep_named_variants_pin_their_flags(tmp_path):
     assert len(cmds) == 4 * 13  # 4 tasks x 13 methods
     # every PEGrad variant pins its energy options (--energy-cap matters only with --task-ref ema)
     for c in (c for c in cmds if c[1].endswith("sac_pegrad.py")):
-        need = ["--energy-loss", "--energy-units", "--projection", "--energy-grad", "--task-ref"]
+        need = ["--energy-loss", "--energy-units", "--projection", "--energy-grad", "--task-ref", "--second-moment"]
         need += ["--energy-cap"] if c[c.index("--task-ref") + 1] == "ema" else []
         assert all(f in c for f in need), c
     paper = [c for c in cmds if "pegrad-paper" in c and "cartpole-swingup" in c][0]
