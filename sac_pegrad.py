@@ -24,7 +24,7 @@ keeps Algorithm 1's cap, ||g_R||); ``--second-moment task`` estimates Adam's per
 size from g_R alone, so that the energy part does not shrink the task's step.
 docs/cpu_fidelity.md has the measurements behind the defaults; ``--energy-loss
 paper --energy-units raw --projection plain --energy-grad sample --task-ref
-minibatch`` is the paper's exact form.
+minibatch --second-moment update`` is the paper's exact form.
 
     python sac_pegrad.py --env dog-run
     python sac_pegrad.py --env h1-walk --hidden-dim 512
@@ -101,9 +101,10 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """entropy coefficient: fixed with --no-autotune, else the initial value of the tuned one"""
     autotune: bool = True
     """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
-    # defaults: the paper's loss, units and projection, with --task-ref ema: in the CPU fidelity
-    # benchmark it used less energy than Base on every task at a return closer to Base's than the
-    # paper's form (the numbers: README, "PEGrad's default"; the runs: docs/cpu_fidelity.md).
+    # defaults: the paper's loss, units and projection, with --task-ref ema --energy-cap task
+    # --second-moment task: in the CPU fidelity benchmark it used less energy than Base on every task,
+    # met the target on as many tasks as any form (final evaluation) and on the most (60k-100k), and
+    # kept Base's return (the numbers: README, "PEGrad's default"; the runs: docs/cpu_fidelity.md).
     energy_loss: Literal["paper", "critic"] = "paper"
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
     energy_units: Literal["raw", "normalised"] = "raw"
@@ -116,10 +117,10 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     task_ref: Literal["minibatch", "ema"] = "ema"
     """what g_E is projected against and capped by: `minibatch` g_R (the paper) or `ema`, g_R averaged
     over updates with Adam's beta1 (bias-corrected), a less noisy task direction (docs/cpu_fidelity.md)"""
-    energy_cap: Literal["ref", "task"] = "ref"
+    energy_cap: Literal["ref", "task"] = "task"
     """what ||g_E_perp|| is capped by: `ref`, the norm of the direction it is projected against (--task-ref),
     or `task`, this minibatch's ||g_R|| (Algorithm 1's bound whatever --task-ref); equal with minibatch"""
-    second_moment: Literal["update", "task"] = "update"
+    second_moment: Literal["update", "task"] = "task"
     """what Adam's second moment (its per-coordinate step size) is estimated from: `update`, g_R + g_E_perp
     (the paper: Adam sees one gradient), or `task`, g_R alone, so the energy part does not shrink the task step"""
 

@@ -289,7 +289,7 @@ def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
               rng=rng["generators"]["warmup"])
     for k in ("resumable", "skipped_updates", "physics_resets"):
         ck.pop(k)
-    for k in ("task_ref", "energy_grad", "energy_cap"):  # flags added later: the old script ran minibatch / sample / ref
+    for k in ("task_ref", "energy_grad", "energy_cap", "second_moment"):  # flags added later (FORMER_DEFAULTS)
         ck["args"].pop(k)
     torch.save(ck, path)
     sac_pegrad.main(sac_pegrad.Args(resume=str(part), total_timesteps=1200))
@@ -298,3 +298,4 @@ def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
     assert sac_pegrad.Args().task_ref == "ema" and "pegrad/norm_ref" not in scalars(part)
     args, _ = run_harness.resume_args(sac_pegrad.Args(resume=str(part)), "sac_pegrad")
     assert args.task_ref == "minibatch" and args.energy_grad == "sample" and args.energy_cap == "ref"
+    assert args.second_moment == "update"
