@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole CPU fidelity benchmark (docs/cpu_fidelity.md) at the config's budget (100k steps) in
-# priority order, seed-major: Base, the default PEGrad (pegrad-ema), the paper's form and the
-# ema direction with the task cap (pegrad-ema-taskcap, and -vtask) first,
+# priority order, seed-major: Base, the former default (pegrad-ema), the paper's form, the ema
+# direction with the task cap (pegrad-ema-taskcap) and today's default (pegrad-ema-taskcap-vtask) first,
 # then the other PEGrad forms, lambda and PCGrad+, the extra variants, the fixed-alpha root and
 # the x100 root. Finished runs are skipped and interrupted ones resumed, so running it again
 # continues where it stopped. A root of finished 50k runs copied to ROOT/100k/autotune is
