@@ -214,19 +214,20 @@ def test_second_moment_task_keeps_the_task_step():
         return p, opt
 
     p_ref, o_ref = warmed("task-only")
+    g, e = torch.randn(n, dtype=torch.float64), torch.randn(n, dtype=torch.float64)  # one probe for both
     steps = {}
     for kind in ("task", "update"):
         p, opt = warmed(kind)
         v = opt.state[p]["exp_avg_sq"]
         if kind == "task":
             torch.testing.assert_close(v, o_ref.state[p_ref]["exp_avg_sq"], rtol=1e-12, atol=0)
-        g, e = torch.randn(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
-        steps[kind] = sac_common.adam_step(opt, [p], g, g if kind == "task" else None)
-        # the diagnostics' model of the step is the step adam_apply takes
+        vg = g if kind == "task" else None
+        steps[kind] = sac_common.adam_step(opt, [p], g, vg)  # the task step in this state
+        # the diagnostics' model of the step is the step adam_apply takes (for a whole update g + e)
+        predicted = sac_common.adam_step(opt, [p], g + e, vg)
         before = p.detach().clone()
-        vg = [g] if kind == "task" else None
-        sac_common.adam_apply(opt, [p], [g + e], torch.tensor(True), vg)
-        torch.testing.assert_close(p.detach() - before, steps[kind], rtol=1e-10, atol=1e-15)
+        sac_common.adam_apply(opt, [p], [g + e], torch.tensor(True), None if vg is None else [vg])
+        torch.testing.assert_close(p.detach() - before, predicted, rtol=1e-10, atol=1e-15)
     ratio = float(steps["update"].norm() / steps["task"].norm())
     assert ratio < 0.8, ratio  # measured ~0.71 = 1/sqrt(2): v doubled by the energy part
 

@@ -202,6 +202,11 @@ def test_very_unequal_norms(project, sr, se):
         assert float(stats["rescaled"]) == float(se > sr)
 
 
+def as_length(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``x`` cut or zero-padded to ``n`` entries (a reference direction drawn for another g_R)."""
+    return x[:n] if x.numel() >= n else torch.cat([x, torch.zeros(n - x.numel(), dtype=x.dtype)])
+
+
 @settings(max_examples=300, deadline=None)
 @given(grad_pair(), grad_pair())
 def test_pegrad_against_a_reference_direction(pair, pair2):
@@ -209,7 +214,7 @@ def test_pegrad_against_a_reference_direction(pair, pair2):
     update is g_R + g_E_perp, and ref = g_R is Algorithm 1 itself."""
     g_r, g_e = pair
     n = g_r.numel()
-    ref = pair2[0][:n] if pair2[0].numel() >= n else torch.cat([pair2[0], torch.zeros(n - pair2[0].numel())])
+    ref = as_length(pair2[0], n)
     update, stats = sac_pegrad.pegrad_project(g_r, g_e, ref=ref)
     assert torch.isfinite(update).all() and all(torch.isfinite(v).all() for v in stats.values())
     ge_perp = update.double() - g_r.double()
@@ -243,7 +248,7 @@ def test_energy_cap_task_keeps_the_reference_direction_with_the_task_norm(pair, 
     its norm capped by ||g_R|| (in Adam's metric with --projection adam), not by ||ref||."""
     g_r, g_e = pair
     n = g_r.numel()
-    ref = pair2[0][:n] if pair2[0].numel() >= n else torch.cat([pair2[0], torch.zeros(n - pair2[0].numel())])
+    ref = as_length(pair2[0], n)
     p = (torch.rand(n, generator=torch.Generator().manual_seed(n)) + 0.1).to(g_r.dtype) if adam else None
     up_t, st_t = sac_pegrad.pegrad_project(g_r, g_e, p, ref, cap_by_task=True)
     up_r, _ = sac_pegrad.pegrad_project(g_r, g_e, p, ref)
