@@ -17,8 +17,8 @@ rescaling (``pcgrad_project``).
 
 The energy objective's options are those of ``sac_pegrad.py`` (``--energy-loss``,
 ``--energy-units``, ``--projection adam``: here the conflict test and the projection
-both use Adam's preconditioned metric, ``--energy-grad``); docs/cpu_fidelity.md has
-the measurements.
+both use Adam's preconditioned metric, ``--energy-grad``, ``--second-moment``; the
+defaults are the paper's form); docs/cpu_fidelity.md has the measurements.
 
 Design decisions as in ``sac_pegrad.py``: pessimistic max over the energy twin,
 no entropy term in the energy target, energy critic in units of a constant
@@ -96,6 +96,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     through the reparameterised action) or `mean` (noise scale detached; docs/cpu_fidelity.md)"""
     projection: Literal["plain", "adam"] = "plain"
     """`plain` (conflict test and projection in Euclidean space) or `adam`: both in Adam's preconditioned metric"""
+    second_moment: Literal["update", "task"] = "update"
+    """what Adam's second moment (its per-coordinate step size) is estimated from: `update`, g_R + g_E'
+    (Adam sees one gradient, as in the paper), or `task`, g_R alone (sac_pegrad.py's default)"""
 
     # networks
     arch: Literal["simba", "mlp"] = "simba"
@@ -387,11 +390,13 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
                                                      args.energy_loss, args.energy_units, parts, args.energy_grad)
     precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
     update, st = pcgrad_project(g_r, g_e, precond)
+    v_grad = g_r if args.second_moment == "task" else None  # what Adam's per-coordinate step size comes from
     if diagnose:
-        st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts))
+        st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts, v_grad))
     grads = unflatten(L.actor_params, update)
     ok = sac_common.all_finite(grads)
-    sac_common.adam_apply(L.actor_optimizer, L.actor_params, grads, ok)
+    sac_common.adam_apply(L.actor_optimizer, L.actor_params, grads, ok,
+                          None if v_grad is None else unflatten(L.actor_params, v_grad))
     if args.autotune:
         alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
         grad_alpha = torch.autograd.grad(alpha_loss, [L.log_alpha])

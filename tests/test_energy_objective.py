@@ -232,7 +232,8 @@ def test_second_moment_task_keeps_the_task_step():
     assert ratio < 0.8, ratio  # measured ~0.71 = 1/sqrt(2): v doubled by the energy part
 
 
-def test_second_moment_flag_reaches_the_optimiser(monkeypatch):
+@pytest.mark.parametrize("module", [sac_pegrad, sac_pcgrad], ids=lambda m: m.__name__)
+def test_second_moment_flag_reaches_the_optimiser(monkeypatch, module):
     """update_actor hands g_R to adam_apply as the second-moment gradient with --second-moment
     task, and nothing (the update itself) with update."""
     from tests.test_sac_compile import built
@@ -248,10 +249,12 @@ def test_second_moment_flag_reaches_the_optimiser(monkeypatch):
 
     monkeypatch.setattr(sac_common, "adam_apply", spy)
     for kind in ("update", "task"):
-        args, L, rb, stats = built(sac_pegrad, "mlp", True, second_moment=kind, energy_cap="task")
-        out = sac_pegrad.update_actor(L, rb.sample(args.batch_size), stats, diagnose=False)
+        extra = {"energy_cap": "task"} if module is sac_pegrad else {}
+        args, L, rb, stats = built(module, "mlp", True, second_moment=kind, **extra)
+        out = module.update_actor(L, rb.sample(args.batch_size), stats, diagnose=False)
         if kind == "update":
             assert seen["v"] is None
         else:  # g_R: its norm is the logged one, and it is not the update (which has an energy part)
-            assert float(seen["v"].norm()) == pytest.approx(float(out["pegrad/norm_gr"]), rel=1e-5)
+            tag = "pegrad" if module is sac_pegrad else "pcgrad"
+            assert float(seen["v"].norm()) == pytest.approx(float(out[f"{tag}/norm_gr"]), rel=1e-5)
             assert float((seen["update"] - seen["v"]).norm()) > 1e-3 * float(seen["v"].norm())

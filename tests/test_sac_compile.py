@@ -42,6 +42,8 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
         extra["task_ref"] = "minibatch"  # the paper's reference direction (the default is ema)
     if name == "sac_pegrad" and arch == "simba":  # the task cap and the g_R-only second moment trace too
         extra.update(energy_cap="task", second_moment="task")
+    if name == "sac_pcgrad" and arch == "mlp":
+        extra["second_moment"] = "task"
     args, L, rb, stats = built(module, arch, autotune, **extra)
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True

@@ -871,11 +871,12 @@ def test_sweep_named_variants_pin_their_flags(tmp_path):
     fid = sh(["bash", SWEEP, "--list", "--config", REPO / "scripts" / "sweeps" / "cpu_fidelity.conf",
               "--root", tmp_path / "f", "--seeds", "1", "--", "--autotune"])
     cmds = [shlex.split(ln.split("\t")[1]) for ln in fid.stdout.splitlines()]
-    assert len(cmds) == 4 * 13  # 4 tasks x 13 methods
-    # every PEGrad variant pins its energy options (--energy-cap matters only with --task-ref ema)
-    for c in (c for c in cmds if c[1].endswith("sac_pegrad.py")):
-        need = ["--energy-loss", "--energy-units", "--projection", "--energy-grad", "--task-ref", "--second-moment"]
-        need += ["--energy-cap"] if c[c.index("--task-ref") + 1] == "ema" else []
+    assert len(cmds) == 4 * 14  # 4 tasks x 14 methods
+    # every PEGrad and PCGrad+ variant pins its energy options (--energy-cap matters only with --task-ref ema)
+    for c in (c for c in cmds if c[1].endswith(("sac_pegrad.py", "sac_pcgrad.py"))):
+        need = ["--energy-loss", "--energy-units", "--projection", "--energy-grad", "--second-moment"]
+        if c[1].endswith("sac_pegrad.py"):
+            need += ["--task-ref"] + (["--energy-cap"] if c[c.index("--task-ref") + 1] == "ema" else [])
         assert all(f in c for f in need), c
     paper = [c for c in cmds if "pegrad-paper" in c and "cartpole-swingup" in c][0]
     i = paper.index("--energy-loss")
