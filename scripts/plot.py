@@ -495,6 +495,9 @@ def parse_args(argv=None):
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: FIRST_ROOT/figures)")
     ap.add_argument("--tasks", default=None, help="comma-separated tasks to plot (default: all found)")
     ap.add_argument("--methods", default=None, help="comma-separated methods to keep (default: all found)")
+    ap.add_argument("--seeds", default=None,
+                    help="seeds to keep, e.g. 1-3 or 1,2,5 (default: all found): the same seeds for every "
+                         "method, when some methods have more")
     ap.add_argument("--select", choices=("best", "final", "tail"), default="best",
                     help="policy of each run for the Pareto plot and the table (default: best)")
     ap.add_argument("--energy", choices=tuple(ENERGY_TAGS), default="per_step",
@@ -513,6 +516,11 @@ def parse_args(argv=None):
                     help="also write energy_by_return.md: the mean energy of all evaluations whose return "
                          "falls in each bin (edges ascending, e.g. 0 300 500 700 1001)")
     args = ap.parse_args(argv)
+    if args.seeds is not None:
+        try:
+            args.seeds = _seed_list(args.seeds)
+        except ValueError:
+            ap.error(f"--seeds {args.seeds!r}: expected seeds and ranges such as 1-3 or 1,2,5")
     if args.return_bins is not None and (len(args.return_bins) < 2 or sorted(args.return_bins) != args.return_bins):
         ap.error("--return-bins needs at least two ascending edges")
     for name in ("last_k", "points", "smooth", "n_boot"):
@@ -521,13 +529,30 @@ def parse_args(argv=None):
     return args
 
 
-def _keep(runs, field: str, wanted: str):
-    """Runs whose ``field`` (task or method) is in the comma-separated ``wanted``; unknown names are an error."""
-    want = [w.strip() for w in wanted.split(",") if w.strip()]
+def _seed_list(spec: str) -> list[int]:
+    """``"1-3,5"`` -> ``[1, 2, 3, 5]`` (ValueError on anything else)."""
+    seeds = []
+    for part in (p.strip() for p in spec.split(",")):
+        lo, _, hi = part.partition("-")
+        lo, hi = int(lo), int(hi or lo)
+        if hi < lo:
+            raise ValueError(part)
+        seeds += range(lo, hi + 1)
+    if not seeds:
+        raise ValueError(spec)
+    return seeds
+
+
+def _names(spec: str) -> list[str]:
+    return [w.strip() for w in spec.split(",") if w.strip()]
+
+
+def _keep(runs, field: str, want: list):
+    """Runs whose ``field`` (task, method or seed) is in ``want``; a value not found is an error."""
     found = sorted({getattr(r, field) for r in runs})
     bad = [w for w in want if w not in found]
     if bad:
-        raise PlotError(f"{field}(s) {', '.join(bad)} not found; found: {', '.join(found)}")
+        raise PlotError(f"{field}(s) {', '.join(map(str, bad))} not found; found: {', '.join(map(str, found))}")
     return [r for r in runs if getattr(r, field) in want]
 
 
@@ -536,9 +561,11 @@ def main(argv=None) -> int:
     try:
         runs = find_runs(args.roots)
         if args.tasks:
-            runs = _keep(runs, "task", args.tasks)
+            runs = _keep(runs, "task", _names(args.tasks))
         if args.methods:
-            runs = _keep(runs, "method", args.methods)
+            runs = _keep(runs, "method", _names(args.methods))
+        if args.seeds:
+            runs = _keep(runs, "seed", args.seeds)
         if args.finished:
             runs = [r for r in runs if (r.path / "DONE").exists()]
             if not runs:

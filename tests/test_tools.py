@@ -656,6 +656,24 @@ def test_plot_bad_input_is_one_line(tmp_path, plot_sweep):
     assert p.returncode == 1 and p.stderr.strip().count("\n") == 0 and "no TensorBoard event files" in p.stderr
     p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--tasks", "dog-run", "--no-figures"], check=False)
     assert p.returncode == 1 and "task(s) dog-run not found; found: cheetah-run, walker-walk" in p.stderr
+    p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--seeds", "4-5", "--no-figures"], check=False)
+    assert p.returncode == 1 and "seed(s) 4, 5 not found; found: 1, 2, 3" in p.stderr
+    for bad in ("x", "3-1", ","):
+        p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--seeds", bad], check=False)
+        assert p.returncode == 2 and "--seeds" in p.stderr and "1-3 or 1,2,5" in p.stderr, p.stderr
+
+
+def test_plot_seeds_compares_the_same_seeds(plot_sweep, tmp_path):
+    """--seeds 1-2 leaves PEGrad's third seed out, so every method of walker-walk has seeds 1 and 2."""
+    out = tmp_path / "s"
+    sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--select", "final", "--n-boot", "200",
+        "--no-figures", "--seeds", "1-2"])
+    rows = read_summary(out / "summary.csv")
+    for method, seeds in KNOWN.items():
+        row = rows[("walker-walk", method)]
+        assert row["seeds"] == "1 2"
+        assert float(row["energy_mean"]) == pytest.approx(np.mean([seeds[s][-1][2] for s in (1, 2)]))
+    assert rows[("cheetah-run", "pegrad")]["seeds"] == "1"  # a task without seed 2 keeps what it has
 
 
 # ============================================================================ evaluate.py
