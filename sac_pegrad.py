@@ -104,7 +104,8 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     # defaults: the paper's loss, units and projection, with --task-ref ema --energy-cap task
     # --second-moment task: in the CPU fidelity benchmark it used less energy than Base on every task,
     # met the target on as many tasks as any form (final evaluation) and on the most (60k-100k), and
-    # kept Base's return (the numbers: README, "PEGrad's default"; the runs: docs/cpu_fidelity.md).
+    # kept Base's return; with 5 seeds it meets it on 3 of 4 tasks under both selections (the
+    # numbers: README, "PEGrad's default"; the runs: docs/cpu_fidelity.md).
     energy_loss: Literal["paper", "critic"] = "paper"
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
     energy_units: Literal["raw", "normalised"] = "raw"
