@@ -3,7 +3,7 @@
 # PEGrad (Algorithm 1 verbatim) and today's default PEGrad, all six runs side by side on one GPU
 # for as long as the budget allows, with the paper's networks and the PEGrad diagnostics logged.
 # Nothing here has run on a GPU yet (no GPU was lent while it was written); the whole script runs on
-# a CPU with DEVICE=cpu (tested with DEVICE=cpu MINUTES=1 STEPS=6000 EXTRA="--arch mlp --hidden-dim 32").
+# a CPU with DEVICE=cpu (tested with DEVICE=cpu MINUTES=1.2 STEPS=3000 EXTRA="--arch mlp --hidden-dim 32 --learning-starts 1000").
 #
 #   bash scripts/gpu_pegrad_learning.sh                  # 8 minutes of training per run, 6 at once
 #   MINUTES=20 bash scripts/gpu_pegrad_learning.sh       # longer
@@ -32,27 +32,19 @@ if [ "$DEVICE" = cuda ]; then FAST=(--cuda --compile --cudagraphs); else FAST=(-
 { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || echo "no nvidia-smi"
   python -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())"; } | tee "$OUT/gpu.txt"
 
-# the methods, with every energy option pinned (as in scripts/sweeps/*.conf)
-PAPER=(--energy-loss paper --energy-units raw --projection plain --energy-grad sample --task-ref minibatch --second-moment update)
-DEFAULT=(--energy-loss paper --energy-units raw --projection plain --energy-grad sample --task-ref ema --energy-cap task --second-moment task)
+# the methods, with every energy option pinned (as in scripts/sweeps/*.conf); sweep.sh builds each
+# run's command (base = sac_lambda.py --lam 0, with --small-control on h1-*) and, per run, starts it
+# or resumes it from RUN_DIR/checkpoints/last.pt (--exec-list, as a Slurm array task does)
+PAPER="--energy-loss paper --energy-units raw --projection plain --energy-grad sample --task-ref minibatch --second-moment update"
+DEFAULT="--energy-loss paper --energy-units raw --projection plain --energy-grad sample --task-ref ema --energy-cap task --second-moment task"
+bash scripts/sweep.sh --list --tasks "${TASKS// /,}" --methods base,pegrad-paper,pegrad-default --seeds "$SEED" \
+  --root "$OUT" --python python --variant "pegrad-paper sac_pegrad.py $PAPER" --variant "pegrad-default sac_pegrad.py $DEFAULT" \
+  --total-timesteps "$STEPS" -- --eval-every "$EVAL_EVERY" --eval-episodes "$EVAL_EPISODES" \
+  --checkpoint-every "$EVAL_EVERY" --print-every "$EVAL_EVERY" "${FAST[@]}" "${EXTRA[@]}" > "$OUT/runs.tsv" || exit 2
 pids=()
-for task in $TASKS; do
-  small=(); [[ "$task" == h1-* ]] && small=(--small-control)  # the paper's Base keeps HumanoidBench's control term
-  for method in base pegrad-paper pegrad; do
-    case $method in
-      base) cmd=(sac_lambda.py --lam 0 "${small[@]}") ;;
-      pegrad-paper) cmd=(sac_pegrad.py "${PAPER[@]}") ;;
-      pegrad) cmd=(sac_pegrad.py "${DEFAULT[@]}") ;;
-    esac
-    dir="$OUT/$task/$method/seed$SEED"
-    if [ -f "$dir/checkpoints/last.pt" ]; then where=(--resume "$dir"); else where=(--run-dir "$dir"); fi
-    mkdir -p "$(dirname "$dir")"
-    timeout -s INT -k 60 "${MINUTES}m" python "${cmd[@]}" --env "$task" --seed "$SEED" --exp-name "$method" \
-      --total-timesteps "$STEPS" --eval-every "$EVAL_EVERY" --eval-episodes "$EVAL_EPISODES" \
-      --checkpoint-every "$EVAL_EVERY" --print-every "$EVAL_EVERY" "${FAST[@]}" "${EXTRA[@]}" "${where[@]}" \
-      > "$dir.log" 2>&1 &
-    pids+=($!)
-  done
+for ((i = 0; i < $(wc -l < "$OUT/runs.tsv"); i++)); do
+  timeout -s INT -k 60 "${MINUTES}m" bash scripts/sweep.sh --exec-list "$OUT/runs.tsv" --index "$i" > /dev/null &
+  pids+=($!)
 done
 echo "gpu_pegrad_learning.sh: ${#pids[@]} runs, ${MINUTES} min each, logs in $OUT/*/*/seed$SEED.log"
 for p in "${pids[@]}"; do wait "$p"; done
