@@ -26,6 +26,12 @@ noisy than one evaluation of a run that has not converged). Without ``eval/*`` s
 ``final`` is the mean of the last ``--last-k`` training episodes, ``best`` the best such
 window and ``tail`` the mean of the second half of the training episodes. A resumed run may log again from its checkpoint's step: when a run's steps go back,
 what it had logged from that step on is dropped (the resumed session's values win).
+
+Every call also writes ``runs.csv``: the points each run contributed (task, method, seed,
+finished, tag, step, value; the return and energy series the tables and figures are made of, at
+full precision). Commit it with the tables: a ``runs.csv`` given in place of a folder is read as
+those runs, so the same command remakes the same tables without the run dirs, and
+``plot.py docs/.../runs.csv runs/new_seeds`` adds new seeds to published ones.
 """
 
 from __future__ import annotations
@@ -64,6 +70,7 @@ class Run:
     method: str
     seed: int
     scalars: dict = field(default_factory=dict)  # tag -> (steps, values), sorted by step
+    finished: bool = False  # DONE in the run dir (or the runs.csv row says so)
 
 
 # ----------------------------------------------------------------------------- reading
@@ -111,9 +118,54 @@ def _identify(run_dir: Path, root: Path) -> tuple[str, str, int] | None:
     return None
 
 
+RUNS_CSV_FIELDS = ("task", "method", "seed", "finished", "tag", "step", "value")
+
+
+def read_runs_csv(path: Path) -> list[Run]:
+    """The runs a ``runs.csv`` (written by :func:`write_runs_csv`) holds, scalars included."""
+    runs: dict[tuple, Run] = {}
+    points: dict[tuple, dict[str, list]] = {}
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if tuple(reader.fieldnames or ()) != RUNS_CSV_FIELDS:
+                raise PlotError(f"{path}: not a runs.csv of plot.py (expected the columns {','.join(RUNS_CSV_FIELDS)})")
+            for row in reader:
+                key = (row["task"], row["method"], int(row["seed"]))
+                if key not in runs:
+                    runs[key] = Run(Path(f"{path}#{key[0]}/{key[1]}/seed{key[2]}"), *key, finished=row["finished"] == "1")
+                    points[key] = {}
+                points[key].setdefault(row["tag"], []).append((int(row["step"]), float(row["value"])))
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, csv.Error) as e:
+        raise PlotError(f"{path}: unreadable runs.csv ({e})") from None
+    for key, run in runs.items():
+        run.scalars = {tag: (np.asarray([s for s, _ in pts], dtype=np.int64), np.asarray([v for _, v in pts]))
+                       for tag, pts in points[key].items()}
+    return list(runs.values())
+
+
+def write_runs_csv(runs: list[Run], path: Path):
+    """One row per point of the series the tables and figures use: the first tag of each of
+    RETURN_TAGS and ENERGY_TAGS that the run logs (what :func:`_series` picks)."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(RUNS_CSV_FIELDS)
+        for run in sorted(runs, key=lambda r: (r.task, r.method, r.seed)):
+            for tags in (RETURN_TAGS, *ENERGY_TAGS.values()):
+                s = _series(run, tags)
+                if s is None:
+                    continue
+                tag, steps, values = s
+                for st, v in zip(steps, values):
+                    w.writerow((run.task, run.method, run.seed, int(run.finished), tag, int(st), repr(float(v))))
+
+
 def find_runs(roots: list[Path]) -> list[Run]:
     runs = []
     for root in roots:
+        if root.is_file() and root.suffix == ".csv":
+            runs += read_runs_csv(root)
+            continue
         if not root.exists():
             raise PlotError(f"{root}: no such folder")
         # os.walk(followlinks=True): a sweep assembled from symlinked run dirs is found too
@@ -124,7 +176,7 @@ def find_runs(roots: list[Path]) -> list[Run]:
             if ident is None:
                 print(f"plot.py: skipping {d}: not TASK/METHOD/seedN nor TASK__METHOD__SEED__TIME", file=sys.stderr)
                 continue
-            runs.append(Run(d, *ident))
+            runs.append(Run(d, *ident, finished=(d / "DONE").exists()))
     if not runs:
         raise PlotError(f"no TensorBoard event files under {', '.join(map(str, roots))}")
     return runs
@@ -491,7 +543,8 @@ def write_tables(rows: list[dict], out: Path, args, written: list[Path], runs: l
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog=__doc__.split("\n\n", 2)[2])
-    ap.add_argument("roots", nargs="+", type=Path, help="sweep roots or run dirs (searched recursively)")
+    ap.add_argument("roots", nargs="+", type=Path,
+                    help="sweep roots or run dirs (searched recursively), or runs.csv files written by plot.py")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: FIRST_ROOT/figures)")
     ap.add_argument("--tasks", default=None, help="comma-separated tasks to plot (default: all found)")
     ap.add_argument("--methods", default=None, help="comma-separated methods to keep (default: all found)")
@@ -556,6 +609,17 @@ def _keep(runs, field: str, want: list):
     return [r for r in runs if getattr(r, field) in want]
 
 
+def _check_runs_csv_kept(target: Path, roots: list[Path], runs: list[Run]):
+    """Writing ``target`` may replace a runs.csv that is an input: only with all of its runs."""
+    for root in roots:
+        if root.is_file() and target.exists() and target.resolve() == root.resolve():
+            have = {(r.task, r.method, r.seed) for r in runs}
+            lost = [r for r in read_runs_csv(root) if (r.task, r.method, r.seed) not in have]
+            if lost:
+                raise PlotError(f"--out would replace {root}, an input, without {len(lost)} of its runs "
+                                f"(left out by --tasks/--methods/--seeds/--finished): choose another --out")
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
@@ -567,7 +631,7 @@ def main(argv=None) -> int:
         if args.seeds:
             runs = _keep(runs, "seed", args.seeds)
         if args.finished:
-            runs = [r for r in runs if (r.path / "DONE").exists()]
+            runs = [r for r in runs if r.finished]
             if not runs:
                 raise PlotError("no finished run (a DONE file in its dir) under the given roots")
         keys = {}
@@ -576,7 +640,8 @@ def main(argv=None) -> int:
             if k in keys:
                 raise PlotError(f"two runs for task {r.task}, method {r.method}, seed {r.seed}: {keys[k]} and {r.path}")
             keys[k] = r.path
-            r.scalars = read_scalars(r.path)
+            if not r.scalars:  # a run dir (those of a runs.csv come with theirs)
+                r.scalars = read_scalars(r.path)
         points = {}
         for r in runs:
             points[id(r)] = select_point(r, args.select, args.energy, args.last_k)
@@ -584,11 +649,18 @@ def main(argv=None) -> int:
         print(f"plot.py: {e}", file=sys.stderr)
         return 1
 
-    out = args.out or (args.roots[0] / "figures")
+    out = args.out or ((args.roots[0].parent if args.roots[0].is_file() else args.roots[0]) / "figures")
+    try:
+        _check_runs_csv_kept(out / "runs.csv", args.roots, runs)
+    except PlotError as e:
+        print(f"plot.py: {e}", file=sys.stderr)
+        return 1
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     rows = summary_rows(runs, points, args.n_boot)
     table = write_tables(rows, out, args, written, runs)
+    write_runs_csv(runs, out / "runs.csv")
+    written.append(out / "runs.csv")
     if not args.no_figures:
         os.environ.setdefault("MPLBACKEND", "Agg")
         import matplotlib

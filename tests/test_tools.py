@@ -12,6 +12,7 @@ import json
 import math
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -674,6 +675,51 @@ def test_plot_seeds_compares_the_same_seeds(plot_sweep, tmp_path):
         assert row["seeds"] == "1 2"
         assert float(row["energy_mean"]) == pytest.approx(np.mean([seeds[s][-1][2] for s in (1, 2)]))
     assert rows[("cheetah-run", "pegrad")]["seeds"] == "1"  # a task without seed 2 keeps what it has
+
+
+def test_plot_runs_csv_remakes_the_tables_and_adds_seeds(plot_sweep, tmp_path):
+    """runs.csv holds what the tables are made of: read back in place of the run dirs it gives the
+    same summary, a runs.csv plus a folder of new seeds gives the tables of both, a run in both is
+    refused, and --out may not replace an input runs.csv with fewer runs."""
+    plot_py = REPO / "scripts" / "plot.py"
+    a, b = tmp_path / "a", tmp_path / "b"
+    sh([PY, plot_py, plot_sweep, "--out", a, "--select", "tail", "--n-boot", "300", "--no-figures",
+        "--return-bins", "0", "150", "400"])
+    with open(a / "runs.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["task"], r["method"], int(r["seed"])) for r in rows} == {
+        (t, m, s) for t, known in TASKS_KNOWN.items() for m, seeds in known.items() for s in seeds}
+    assert {r["tag"] for r in rows} == {"eval/return", "eval/energy_per_step"}  # the series used, not charts/*
+    assert all(r["finished"] == "0" for r in rows)
+    sh([PY, plot_py, a / "runs.csv", "--out", b, "--select", "tail", "--n-boot", "300", "--no-figures",
+        "--return-bins", "0", "150", "400"])
+    for name in ("summary.csv", "summary.md", "energy_by_return.md", "runs.csv"):
+        assert (a / name).read_text() == (b / name).read_text(), name
+    # published seeds 1-2 (a runs.csv) + a folder holding seed 3: the tables of all three
+    c, d = tmp_path / "c", tmp_path / "d"
+    sh([PY, plot_py, plot_sweep, "--out", c, "--seeds", "1-2", "--n-boot", "300", "--no-figures"])
+    new = tmp_path / "new" / "walker-walk" / "pegrad" / "seed3"
+    shutil.copytree(plot_sweep / "walker-walk" / "pegrad" / "seed3", new)
+    (new / "DONE").write_text("3000\n")
+    sh([PY, plot_py, c / "runs.csv", tmp_path / "new", "--out", d, "--n-boot", "300", "--no-figures"])
+    full = tmp_path / "full"
+    sh([PY, plot_py, plot_sweep, "--out", full, "--n-boot", "300", "--no-figures"])
+    assert read_summary(d / "summary.csv") == read_summary(full / "summary.csv")
+    with open(d / "runs.csv") as f:  # finished as found: seed 3 has DONE, the others had none
+        assert {r["seed"] for r in csv.DictReader(f) if r["finished"] == "1"} == {"3"}
+    sh([PY, plot_py, d / "runs.csv", "--finished", "--out", tmp_path / "f", "--no-figures", "--n-boot", "300"])
+    assert set(read_summary(tmp_path / "f" / "summary.csv")) == {("walker-walk", "pegrad")}
+    # the same run from two sources, a file that is not a runs.csv, and a subset written over its input
+    p = sh([PY, plot_py, a / "runs.csv", plot_sweep, "--no-figures", "--out", tmp_path / "e"], check=False)
+    assert p.returncode == 1 and "two runs for task" in p.stderr
+    (tmp_path / "x.csv").write_text("task,method\nt,m\n")
+    p = sh([PY, plot_py, tmp_path / "x.csv", "--no-figures"], check=False)
+    assert p.returncode == 1 and "not a runs.csv" in p.stderr and p.stderr.strip().count("\n") == 0
+    before = (a / "runs.csv").read_text()
+    p = sh([PY, plot_py, a / "runs.csv", "--seeds", "1", "--out", a, "--no-figures"], check=False)
+    assert p.returncode == 1 and "without" in p.stderr and (a / "runs.csv").read_text() == before
+    sh([PY, plot_py, a / "runs.csv", "--out", a, "--no-figures", "--select", "tail", "--n-boot", "300"])
+    assert (a / "runs.csv").read_text() == before  # all of its runs: allowed, and the same file
 
 
 # ============================================================================ evaluate.py
