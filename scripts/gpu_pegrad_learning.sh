@@ -11,7 +11,7 @@
 # Each run is stopped after MINUTES with SIGINT (run_harness ends it with a resume line; its last
 # checkpoint is in RUN_DIR/checkpoints, so `python SCRIPT --resume RUN_DIR` continues it on a later
 # lease). Runs go to OUT/TASK/METHOD/seed1, so scripts/plot.py reads them; the summary of the last
-# evaluations and the diagnostics is OUT/summary.md and OUT/diagnostics.txt.
+# evaluations and the diagnostics is OUT/summary.md and OUT/diagnostics.md.
 # Knobs (environment): OUT (runs/gpu_pegrad_learning), DEVICE (cuda), TASKS ("dog-run h1-walk"),
 # MINUTES (8) per run, STEPS (2000000, the cap if MINUTES does not end it first), EVAL_EVERY
 # (10000), EVAL_EPISODES (5), SEED (1), EXTRA (further args for every run, e.g. "--arch mlp").
@@ -51,23 +51,6 @@ for p in "${pids[@]}"; do wait "$p"; done
 for f in "$OUT"/*/*/seed"$SEED".log; do echo "== $f"; tail -n 3 "$f"; done
 
 # the last evaluation of every run (return, energy per step) and the diagnostics over its second half
-python scripts/plot.py "$OUT" --select final --no-figures --out "$OUT" > /dev/null && cat "$OUT/summary.md"
-python - "$OUT" <<'PY' | tee "$OUT/diagnostics.txt"
-import sys
-from pathlib import Path
-import numpy as np
-sys.path.insert(0, "scripts")
-import plot
-tags = ["charts/SPS", "pegrad/cos_gr_ge", "pegrad/rescale_frac", "pegrad/norm_gr", "pegrad/norm_ge",
-        "pegrad/step_dLE_energy", "pegrad/step_dLR_energy", "eval/qe_rel_bias", "losses/alpha"]
-for d in sorted(p.parent for p in Path(sys.argv[1]).glob("*/*/seed*/events.out.tfevents.*")):
-    sc = plot.read_scalars(d)
-    cells = []
-    for t in tags:
-        if t in sc and len(sc[t][1]):
-            steps, vals = np.asarray(sc[t][0]), np.asarray(sc[t][1], dtype=float)
-            cells.append(f"{t.split('/')[1]}={np.nanmean(vals[steps >= steps.max() / 2]):.4g}")
-    last = int(max((max(v[0]) for v in sc.values() if len(v[0])), default=0))
-    print(f"{'/'.join(d.parts[-3:])} (to step {last}): " + " ".join(cells))
-PY
+python scripts/plot.py "$OUT" --select final --no-figures --diagnostics --out "$OUT" > /dev/null && cat "$OUT/summary.md"
+cat "$OUT/diagnostics.md"
 echo "gpu_pegrad_learning.sh: wrote $OUT"

@@ -32,6 +32,12 @@ finished, tag, step, value; the return and energy series the tables and figures 
 full precision). Commit it with the tables: a ``runs.csv`` given in place of a folder is read as
 those runs, so the same command remakes the same tables without the run dirs, and
 ``plot.py docs/.../runs.csv runs/new_seeds`` adds new seeds to published ones.
+
+``--diagnostics`` also writes ``diagnostics.md``: per task, one column per method and one row per
+diagnostic the runs logged (PEGrad's ``pegrad/*`` and PCGrad+'s ``pcgrad/*``: cos(g_R, g_E), the
+norms, the cap's rate, the applied Adam step's effects; alpha, training energy, the energy critic's
+bias, SPS), each run's mean over the second half of training, then mean [min, max] over seeds.
+It needs the run dirs: a runs.csv holds the return and energy series only.
 """
 
 from __future__ import annotations
@@ -539,6 +545,94 @@ def write_tables(rows: list[dict], out: Path, args, written: list[Path], runs: l
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------- diagnostics
+# what diagnostics.md shows, in this order: a few run-level scalars, then the projection's own
+# (``pegrad/X`` of sac_pegrad.py and ``pcgrad/X`` of sac_pcgrad.py share the row X), then SPS
+DIAG_HEAD = ("charts/episodic_energy_per_step", "losses/alpha", "eval/qe_rel_bias")
+DIAG_PREFIXES = ("pegrad/", "pcgrad/")
+DIAG_ORDER = ("cos_gr_ge", "norm_gr", "norm_ge", "norm_ge_perp", "rescale_frac", "conflict_frac", "norm_ref",
+              "cos_gr_ref", "norm_ge_entropy", "norm_ge_critic", "cos_ge_parts", "step_cos_gr_denergy",
+              "step_energy_raises_LE", "step_energy_moves_LR", "step_dLE_energy", "step_dLR_energy", "step_dLR_task")
+DIAG_TAIL = ("charts/SPS",)
+DIAG_HELP = {
+    "charts/episodic_energy_per_step": "energy per step of the training episodes (exploration noise included)",
+    "losses/alpha": "entropy coefficient α",
+    "eval/qe_rel_bias": "energy critic's bias against the Monte-Carlo discounted energy of the evaluated episodes, relative",
+    "cos_gr_ge": "cosine of g_R and g_E",
+    "norm_gr": "‖g_R‖", "norm_ge": "‖g_E‖", "norm_ge_perp": "‖energy part of the update‖ (after projection and cap)",
+    "rescale_frac": "share of updates whose projected g_E was cut to the cap",
+    "conflict_frac": "share of updates with g_R·g_E < 0 (PCGrad+ projects only these)",
+    "norm_ref": "‖running average of g_R‖ (--task-ref ema)", "cos_gr_ref": "cosine of g_R and its running average",
+    "norm_ge_entropy": "‖α ∇log π‖, the entropy part of g_E", "norm_ge_critic": "‖c ∇Q̂_e‖, the energy-critic part of g_E",
+    "cos_ge_parts": "cosine of those two parts",
+    "step_cos_gr_denergy": "cosine of g_R and the energy part of the step Adam applies",
+    "step_energy_raises_LE": "share of updates whose applied energy step raises L_E (first order)",
+    "step_energy_moves_LR": "share of updates whose applied energy step changes L_R by > 10 % of the task step's change",
+    "step_dLE_energy": "first-order change of L_E by the applied energy step",
+    "step_dLR_energy": "first-order change of L_R by the applied energy step",
+    "step_dLR_task": "first-order change of L_R by the applied task step",
+    "charts/SPS": "env steps per second",
+}
+
+
+def diagnostic_values(run: Run) -> dict[str, float]:
+    """Row name -> the mean of that scalar over the second half of ``run``: the points logged at
+    steps >= half of the run's last logged step (over all its scalars); NaNs are left out."""
+    last = max((int(st[-1]) for st, _ in run.scalars.values() if len(st)), default=0)
+    out = {}
+    for tag, (st, va) in run.scalars.items():
+        name = tag
+        for pre in DIAG_PREFIXES:
+            if tag.startswith(pre):
+                name = tag[len(pre):]
+        if name == tag and tag not in DIAG_HEAD + DIAG_TAIL:
+            continue
+        v = va[st >= last / 2]
+        v = v[np.isfinite(v)]
+        if len(v):
+            out[name] = float(v.mean())
+    return out
+
+
+def diagnostics_table(runs: list[Run]) -> list[str]:
+    """Markdown lines: per task, one row per diagnostic and one column per method, each cell the
+    mean over seeds of the runs' second-half means with [min, max] over seeds."""
+    lines = ["# Diagnostics over the second half of training",
+             "",
+             "Each run's value is the mean of the scalar over the points logged at steps >= half of the "
+             "run's last step; a cell is the mean over seeds [min, max over seeds]. Rows without a prefix "
+             "are `pegrad/X` (sac_pegrad.py) or `pcgrad/X` (sac_pcgrad.py). Runs read from a runs.csv "
+             "carry only their return and energy series, so they have no diagnostics here; the seeds row "
+             "lists the runs that logged any.", ""]
+    seen: list[str] = []
+    for task in sorted({r.task for r in runs}):
+        task_runs = [r for r in runs if r.task == task]
+        methods = method_order({r.method for r in task_runs})
+        vals = {m: [(r.seed, diagnostic_values(r)) for r in sorted(task_runs, key=lambda r: r.seed) if r.method == m]
+                for m in methods}
+        found = {name for m in methods for _, d in vals[m] for name in d}
+        proj = [n for n in DIAG_ORDER if n in found] + sorted(found - set(DIAG_ORDER) - set(DIAG_HEAD + DIAG_TAIL))
+        rows = [n for n in DIAG_HEAD if n in found] + proj + [n for n in DIAG_TAIL if n in found]
+        lines += [f"## {task}", "", "| diagnostic | " + " | ".join(method_label(m) for m in methods) + " |",
+                  "|---|" + "---|" * len(methods)]
+        lines.append("| seeds | " + " | ".join(",".join(str(s) for s, d in vals[m] if d) or "–" for m in methods) + " |")
+        for name in rows:
+            cells = []
+            for m in methods:
+                xs = np.asarray([d[name] for _, d in vals[m] if name in d])
+                if not len(xs):
+                    cells.append("–")
+                elif len(xs) == 1:
+                    cells.append(f"{xs[0]:.4g}")
+                else:
+                    cells.append(f"{xs.mean():.4g} [{xs.min():.4g}, {xs.max():.4g}]")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            seen += [name] if name not in seen else []
+        lines.append("")
+    lines += ["## Rows", ""] + [f"- `{n}`: {DIAG_HELP[n]}" for n in seen if n in DIAG_HELP]
+    return lines + [""]
+
+
 # ----------------------------------------------------------------------------- main
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -565,6 +659,9 @@ def parse_args(argv=None):
     ap.add_argument("--target", type=float, nargs=2, metavar=("ENERGY_MAX", "RETURN_MIN"), default=None,
                     help="add a score card: tasks where a method uses <= ENERGY_MAX x the reference's energy "
                          "at >= RETURN_MIN x its return (e.g. --target 0.6 0.95)")
+    ap.add_argument("--diagnostics", action="store_true",
+                    help="also write diagnostics.md: per task and method, the PEGrad/PCGrad+ diagnostics, alpha, "
+                         "training energy, the energy critic's bias and SPS over the second half of training")
     ap.add_argument("--return-bins", type=float, nargs="+", metavar="EDGE", default=None,
                     help="also write energy_by_return.md: the mean energy of all evaluations whose return "
                          "falls in each bin (edges ascending, e.g. 0 300 500 700 1001)")
@@ -661,6 +758,9 @@ def main(argv=None) -> int:
     table = write_tables(rows, out, args, written, runs)
     write_runs_csv(runs, out / "runs.csv")
     written.append(out / "runs.csv")
+    if args.diagnostics:
+        (out / "diagnostics.md").write_text("\n".join(diagnostics_table(runs)))
+        written.append(out / "diagnostics.md")
     if not args.no_figures:
         os.environ.setdefault("MPLBACKEND", "Agg")
         import matplotlib

@@ -333,7 +333,7 @@ def tiny_sac_sweep(tmp_path_factory):
         pytest.skip("sac_pegrad.py is not in the tree yet (lead's issue-7 part)")
     root = tmp_path_factory.mktemp("tiny_sac") / "sw"
     cmd = ["bash", SWEEP, "--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1,2", "--jobs", "2",
-           "--root", root, "--python", PY, "--", *TINY_SAC]
+           "--root", root, "--python", PY, "--", *TINY_SAC, "--log-every", "100"]  # logs (diagnostics) at 100, 200
     t0 = time.perf_counter()
     first = sh(cmd, timeout=600, check=False)
     return root, cmd, first, time.perf_counter() - t0
@@ -371,6 +371,14 @@ def test_plot_on_the_tiny_real_sweep(tiny_sac_sweep, tmp_path):
         printed.append(float(re.findall(r"eval step=\d+ return=([-\d.]+)", log)[-1]))
     assert float(row["return_mean"]) == pytest.approx(np.mean(printed), abs=0.01)
     assert (tmp_path / "pareto_cartpole-balance.png").is_file() and (tmp_path / "energy_cartpole-balance.pdf").is_file()
+    # --diagnostics on real runs: PEGrad's own scalars are there and in their ranges
+    sh([PY, REPO / "scripts" / "plot.py", root, "--out", tmp_path / "d", "--no-figures", "--n-boot", "100", "--diagnostics"])
+    rows = {ln.split(" | ")[0][2:]: ln for ln in (tmp_path / "d" / "diagnostics.md").read_text().splitlines()
+            if ln.startswith("| ")}
+    assert rows["seeds"].endswith("| 1,2 |")
+    for name, lo, hi in (("cos_gr_ge", -1, 1), ("rescale_frac", 0, 1), ("norm_gr", 0, np.inf), ("losses/alpha", 0, np.inf)):
+        mean = float(rows[name].split(" | ")[1].split(" [")[0])
+        assert lo <= mean <= hi, rows[name]
 
 
 # ============================================================================ Slurm
@@ -610,6 +618,42 @@ def test_plot_target_scorecard_counts_the_tasks(plot_sweep, tmp_path):
     # --finished keeps only runs with DONE (none here: the fixture's runs are event files alone)
     p = sh([PY, REPO / "scripts" / "plot.py", plot_sweep, "--out", out, "--no-figures", "--finished"], check=False)
     assert p.returncode == 1 and "no finished run" in p.stderr
+
+
+def test_plot_diagnostics_are_second_half_means_over_seeds(tmp_path):
+    """diagnostics.md: each run's mean over steps >= half its last step, then mean [min, max] over
+    seeds; pegrad/X and pcgrad/X share a row; runs from a runs.csv add none."""
+    root = tmp_path / "sw"
+    task = "cartpole-balance"
+    ev = {"eval/return": [(2000, 10.0), (4000, 20.0)], "eval/energy_per_step": [(2000, 1.0), (4000, 2.0)]}
+    # steps 1000..4000: the second half is 2000, 3000, 4000
+    write_events(root / task / "pegrad" / "seed1", {**ev, "pegrad/cos_gr_ge": [(1000, -1.0), (2000, 0.5), (3000, 0.25), (4000, 0.75)],
+                                                     "pegrad/rescale_frac": [(1000, 0.0), (3000, 1.0)], "losses/alpha": [(4000, 0.125)]})
+    write_events(root / task / "pegrad" / "seed2", {**ev, "pegrad/cos_gr_ge": [(1000, 1.0), (2000, -0.5), (4000, -0.25)],
+                                                     "losses/alpha": [(4000, 0.25)]})
+    write_events(root / task / "pcgrad" / "seed1", {**ev, "pcgrad/cos_gr_ge": [(2000, 0.5)], "pcgrad/conflict_frac": [(4000, 0.5)],
+                                                     "losses/qf1_loss": [(4000, 9.0)]})
+    write_events(root / task / "base" / "seed1", ev)
+    out = tmp_path / "out"
+    sh([PY, REPO / "scripts" / "plot.py", root, "--out", out, "--no-figures", "--n-boot", "100", "--diagnostics"])
+    lines = (out / "diagnostics.md").read_text().splitlines()
+    header = next(ln for ln in lines if ln.startswith("| diagnostic |"))
+    assert header == "| diagnostic | Base | PCGrad+ | PEGrad |"
+    rows = {ln.split(" | ")[0][2:]: ln.split(" | ")[1:] for ln in lines if ln.startswith("| ") and ln != header}
+    assert rows["seeds"] == ["–", "1", "1,2 |"]
+    # seed 1: (0.5 + 0.25 + 0.75) / 3 = 0.5; seed 2: (-0.5 - 0.25) / 2 = -0.375 -> mean 0.0625
+    assert rows["cos_gr_ge"] == ["–", "0.5", "0.0625 [-0.375, 0.5] |"]
+    assert rows["rescale_frac"] == ["–", "–", "1 |"]  # seed 2 does not log it: seed 1 alone
+    assert rows["conflict_frac"] == ["–", "0.5", "– |"]
+    assert rows["losses/alpha"] == ["–", "–", "0.1875 [0.125, 0.25] |"]
+    assert "losses/qf1_loss" not in rows and "eval/return" not in rows
+    order = [k for k in rows if k != "seeds"]
+    assert order == ["losses/alpha", "cos_gr_ge", "rescale_frac", "conflict_frac"], order
+    # the runs.csv written alongside keeps return and energy only: remade from it, no diagnostics
+    sh([PY, REPO / "scripts" / "plot.py", out / "runs.csv", "--out", tmp_path / "again", "--no-figures", "--n-boot", "100",
+        "--diagnostics"])
+    again = [ln for ln in (tmp_path / "again" / "diagnostics.md").read_text().splitlines() if ln.startswith("| ")]
+    assert again[1:] == ["| seeds | – | – | – |"], again
 
 
 def test_plot_follows_symlinked_run_dirs(plot_sweep, tmp_path):
