@@ -5,21 +5,31 @@ values in docs/cpu_fidelity.md (final evaluation only; its run dirs are gone and
 tabulated); seeds 4-5 elsewhere: runs.csv here. Base and the default: ../5seeds/. The tail is the mean
 of the evaluations at 60k-100k, as plot.py --select tail. Run from the repository root.
 """
-import csv, collections
+import collections
+import csv
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[6] / "scripts"))
+import plot  # noqa: E402  scripts/plot.py: its runs.csv reader and its final/tail selection
+
 D = "docs/results/cpu_fidelity/100k/autotune"
+
+
 def means(path, method):
     return {r["task"]: (float(r["return_mean"]), float(r["energy_mean"]), int(r["n_seeds"]))
             for r in csv.DictReader(open(path)) if r["method"] == method}
+
+
 def per_seed(path, tail):
-    d = collections.defaultdict(dict)
-    for r in csv.DictReader(open(path)):
-        if r["tag"] in ("eval/return", "eval/energy_per_step"):
-            d[(r["task"], r["seed"], r["tag"])][int(r["step"])] = float(r["value"])
+    """{(task, seed): {"eval/return": R, "eval/energy_per_step": E}}, selected as plot.py's --select."""
     out = collections.defaultdict(dict)
-    for (task, seed, tag), s in d.items():
-        v = [x for st, x in s.items() if st >= 60000] if tail else [s[max(s)]]
-        out[(task, seed)][tag] = sum(v) / len(v)
+    for run in plot.read_runs_csv(Path(path)):
+        r, e, _ = plot.select_point(run, "tail" if tail else "final", "per_step", last_k=10)
+        out[(run.task, str(run.seed))] = {"eval/return": r, "eval/energy_per_step": e}
     return out
+
+
 for sel, tail in (("final", False), ("tail", True)):
     sub = "tail/" if tail else ""
     ema3 = means(f"{D}/{sub}summary.csv", "pegrad-ema")

@@ -9,6 +9,11 @@ python docs/results/cpu_fidelity/100k/autotune/more_forms/compare.py
 import collections
 import csv
 import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[6] / "scripts"))
+import plot  # noqa: E402  scripts/plot.py: its runs.csv reader and its final/tail selection
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TASKS = ("cartpole-swingup", "ball_in_cup-catch", "point_mass-easy", "cartpole-balance")
@@ -20,14 +25,11 @@ def base_means(path):
 
 
 def per_seed(path, tail):
-    series = collections.defaultdict(dict)
-    for r in csv.DictReader(open(path)):
-        if r["tag"] in ("eval/return", "eval/energy_per_step"):
-            series[(r["method"], r["task"], r["seed"], r["tag"])][int(r["step"])] = float(r["value"])
+    """{(method, task): {seed: {"eval/return": R, "eval/energy_per_step": E}}}, selected as plot.py's --select."""
     out = collections.defaultdict(dict)
-    for (method, task, seed, tag), s in series.items():
-        v = [x for st, x in s.items() if st >= 60000] if tail else [s[max(s)]]
-        out[(method, task)].setdefault(seed, {})[tag] = sum(v) / len(v)
+    for run in plot.read_runs_csv(Path(path)):
+        r, e, _ = plot.select_point(run, "tail" if tail else "final", "per_step", last_k=10)
+        out[(run.method, run.task)][str(run.seed)] = {"eval/return": r, "eval/energy_per_step": e}
     return out
 
 
