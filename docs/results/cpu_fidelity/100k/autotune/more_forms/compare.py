@@ -4,7 +4,9 @@ Base's run dirs are gone, so its 3-seed means come from ../summary.csv (final ev
 ../tail/summary.csv (mean of the evaluations at 60k-100k, as plot.py --select tail); the forms'
 per-seed values come from runs.csv here. Target (issue 10): <= 0.6x Base's energy per step at
 >= 0.95x its return. Prints the markdown table of docs/cpu_fidelity.md. Run from anywhere:
-python docs/results/cpu_fidelity/100k/autotune/more_forms/compare.py
+python docs/results/cpu_fidelity/100k/autotune/more_forms/compare.py [RUNS_CSV ...]
+With RUNS_CSV files (plot.py's runs.csv of later sessions' tables) their runs join this table's:
+a form's seeds may then come from several sessions (each (form, task, seed) from one file only).
 """
 import collections
 import csv
@@ -24,12 +26,16 @@ def base_means(path):
             for r in csv.DictReader(open(path)) if r["method"] == "base"}
 
 
-def per_seed(path, tail):
+def per_seed(paths, tail):
     """{(method, task): {seed: {"eval/return": R, "eval/energy_per_step": E}}}, selected as plot.py's --select."""
     out = collections.defaultdict(dict)
-    for run in plot.read_runs_csv(Path(path)):
-        r, e, _ = plot.select_point(run, "tail" if tail else "final", "per_step", last_k=10)
-        out[(run.method, run.task)][str(run.seed)] = {"eval/return": r, "eval/energy_per_step": e}
+    for path in paths:
+        for run in plot.read_runs_csv(Path(path)):
+            seeds = out[(run.method, run.task)]
+            if str(run.seed) in seeds:
+                sys.exit(f"compare.py: {run.method} {run.task} seed {run.seed} is in two of {paths}")
+            r, e, _ = plot.select_point(run, "tail" if tail else "final", "per_step", last_k=10)
+            seeds[str(run.seed)] = {"eval/return": r, "eval/energy_per_step": e}
     return out
 
 
@@ -41,8 +47,9 @@ def ratios(runs, base, method, task):
     return R / br, E / be, R >= 0.95 * br and E <= 0.6 * be, E > be
 
 
-final = per_seed(os.path.join(HERE, "runs.csv"), tail=False)
-tail = per_seed(os.path.join(HERE, "runs.csv"), tail=True)
+paths = [os.path.join(HERE, "runs.csv")] + sys.argv[1:]
+final = per_seed(paths, tail=False)
+tail = per_seed(paths, tail=True)
 bfinal = base_means(os.path.join(HERE, "..", "summary.csv"))
 btail = base_means(os.path.join(HERE, "..", "tail", "summary.csv"))
 print("| form | task | per seed, final (R / E per step) | final: R, E vs Base | 60k–100k: R, E vs Base |")
