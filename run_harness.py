@@ -222,7 +222,8 @@ def open_run(args, default_dir: str, start_step: int, resumed: bool, device=None
     """Create the run directory (``args.run_dir``, default ``default_dir``) and its writer.
 
     On resume the writer purges events after ``start_step`` (what a killed session logged past
-    its checkpoint; what it logged at the checkpoint step came before the checkpoint and stays).
+    its checkpoint; what it logged at the checkpoint step came before the checkpoint and stays);
+    a fresh run in a directory with event files purges all of them.
     Prints the start-up line: run directory, device, how to watch it in TensorBoard.
     """
     from torch.utils.tensorboard import SummaryWriter
@@ -238,7 +239,14 @@ def open_run(args, default_dir: str, start_step: int, resumed: bool, device=None
                    config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(args.run_dir)),
                    id=re.sub(r"[^A-Za-z0-9_-]", "_", os.path.basename(os.path.normpath(args.run_dir)))[-64:],
                    resume="allow", save_code=True)
-    writer = SummaryWriter(args.run_dir, purge_step=start_step + 1 if resumed else None)
+    # A fresh run in a directory that already holds event files (a run killed before its first
+    # checkpoint, restarted by sweep.sh) purges them from step 0, or TensorBoard and plot.py would
+    # read the dead run's curve and the new one as one series.
+    stale = not resumed and any(f.startswith("events.out.tfevents.") for f in os.listdir(args.run_dir))
+    if stale:
+        print(f"{args.run_dir}: already holds event files and no checkpoint to resume; "
+              "starting fresh, readers drop the old events", flush=True)
+    writer = SummaryWriter(args.run_dir, purge_step=start_step + 1 if resumed else (0 if stale else None))
     _RUN["run_dir"] = args.run_dir
     if not resumed:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(

@@ -84,6 +84,34 @@ def test_resume_of_a_foreign_or_partial_checkpoint_is_one_line(tmp_path):
         H.parse_cli(Toy, ["--resume", str(tmp_path / "nope")])
 
 
+def _scalars(run_dir, tag="x"):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+
+def test_a_fresh_run_in_a_dir_with_a_dead_runs_events_reads_as_the_new_run_only(tmp_path):
+    # a run killed before its first checkpoint leaves events and no last.pt; sweep.sh starts it
+    # again in the same dir, and readers must see the new run's curve only
+    from torch.utils.tensorboard import SummaryWriter
+    d = tmp_path / "run"
+    dead = SummaryWriter(str(d))
+    for step in range(0, 500, 100):
+        dead.add_scalar("x", -1.0, step)
+    dead.close()
+    w = H.open_run(Toy(run_dir=str(d)), "unused", start_step=0, resumed=False)
+    for step in range(0, 300, 100):
+        w.add_scalar("x", float(step), step)
+    w.close()
+    assert _scalars(d) == [(0, 0.0), (100, 100.0), (200, 200.0)]
+    # and a resume after a checkpoint at 200 keeps 0..200 and drops what came after it
+    w = H.open_run(Toy(run_dir=str(d)), "unused", start_step=100, resumed=True)
+    w.add_scalar("x", 7.0, 200)
+    w.close()
+    assert _scalars(d) == [(0, 0.0), (100, 100.0), (200, 7.0)]
+
+
 def test_cli_choices_are_listed_in_one_line():
     with pytest.raises(SystemExit) as e:
         H.parse_cli(Toy, ["--arch", "transformer"])
