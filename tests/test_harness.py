@@ -105,7 +105,7 @@ def test_a_fresh_run_in_a_dir_with_a_dead_runs_events_reads_as_the_new_run_only(
         w.add_scalar("x", float(step), step)
     w.close()
     assert _scalars(d) == [(0, 0.0), (100, 100.0), (200, 200.0)]
-    # and a resume after a checkpoint at 200 keeps 0..200 and drops what came after it
+    # and a resume from a checkpoint at step 100 keeps 0..100 and drops the 200 logged after it
     w = H.open_run(Toy(run_dir=str(d)), "unused", start_step=100, resumed=True)
     w.add_scalar("x", 7.0, 200)
     w.close()
