@@ -37,7 +37,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional, get_args
+from typing import ClassVar, Literal, Optional, get_args
 
 import numpy as np
 import torch
@@ -57,6 +57,9 @@ METHODS = get_args(Method)
 
 @dataclass
 class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir, resume, the protocols' flags
+    #: flags renamed since checkpoints were written (old name -> new name): a resumed run keeps the
+    #: stored value under the new name (run_harness.renamed_args)
+    RENAMED_ARGS: ClassVar[dict] = {"energy_scale": "energy_value_coef"}
     # ---- experiment -------------------------------------------------------------------------
     exp_name: str = SCRIPT
     """name of this experiment (part of the default run dir)"""
@@ -92,8 +95,8 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """lambda method only: A = A_r - lam * A_e, with A_e the advantage of dt * energy (energy weighted like the env's reward terms, as a penalty -lam * dt * energy would be)"""
     torque_penalty: float = PAPER_TORQUE_WEIGHT
     """penalty method only: weight w of the reward term -w * ||tau||^2 (paper 0.0002; 0 gives the lambda=0 baseline)"""
-    energy_scale: float = 1e-3
-    """energy is multiplied by this before it reaches the energy critic (keeps value targets O(1); advantages are normalised anyway)"""
+    energy_value_coef: float = 1e-3
+    """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
     total_timesteps: int = 10_000 * 4096 * 24
     """total env steps (the paper: 10k iterations of 4096 envs x 24 steps)"""
@@ -199,13 +202,13 @@ def style_reward(logits: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
 
 
 def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
-    """Algorithm 1 (PEGrad) on two flat gradients, branch-free; returns ``(update, stats)``.
+    """Algorithm 1 (PEGrad) on two flat gradients, branch-free; returns ``(update, proj_stats)``.
 
     The same contract, numerics and stats keys as ``sac_pegrad.pegrad_project`` (and the same
     shared tests in tests/test_projection.py): g_E_perp = g_E - (g_R.g_E / g_R.g_R) g_R, rescaled
     by min(1, ||g_R|| / ||g_E_perp||); update = g_R + g_E_perp (so ``update - g_r`` is the
     rescaled g_E_perp). float64 arithmetic, results in the input dtype; g_R = 0 gives update = 0,
-    g_E = 0 gives update = g_R, never NaN. ``stats`` (0-dim): cos, norm_gr, norm_ge,
+    g_E = 0 gives update = g_R, never NaN. ``proj_stats`` (0-dim): cos, norm_gr, norm_ge,
     norm_ge_perp (after the rescale), rescaled (1.0 where the rescale fired).
     """
     r = g_r.to(torch.float64, copy=True)
@@ -215,9 +218,9 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     n_r, n_e, n_p = rr.sqrt(), ee.sqrt(), torch.linalg.vector_norm(perp)
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
     update = r.addcmul_(perp, scale)
-    stats = {"cos": re / (n_r * n_e).clamp_min(eps), "norm_gr": n_r, "norm_ge": n_e,
+    proj_stats = {"cos": re / (n_r * n_e).clamp_min(eps), "norm_gr": n_r, "norm_ge": n_e,
              "norm_ge_perp": scale * n_p, "rescaled": (n_p > n_r).double()}
-    return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
+    return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in proj_stats.items()}
 
 
 def chain_project(grads: torch.Tensor, eps: float = 1e-12, rel_tol: float = 1e-5):
@@ -379,26 +382,26 @@ def objective_rewards(method: str, task_r, style_r, energy, torque_term, args) -
     style reward; energy: per-step energy; torque_term: the env's -||tau||^2 at weight 1."""
     if method == "penalty":
         return (task_r + style_r + args.torque_penalty * torque_term).unsqueeze(-1)
-    e = energy * args.energy_scale
+    e = energy * args.energy_value_coef
     if method == "pegrad-chain":
         return torch.stack([task_r, style_r, e], -1)
     return torch.stack([task_r + style_r, e], -1)
 
 
-def scalarised_advantage(adv: torch.Tensor, lam: float, reward_dt: float, energy_scale: float) -> torch.Tensor:
+def scalarised_advantage(adv: torch.Tensor, lam: float, reward_dt: float, energy_value_coef: float) -> torch.Tensor:
     """``lambda`` method: A_r - lam * A_e (Appendix "Multi-Objective PPO").
 
-    adv (..., 2) = (task advantage, advantage of energy * energy_scale). The energy is weighted
+    adv (..., 2) = (task advantage, advantage of energy * energy_value_coef). The energy is weighted
     like every env reward term (x dt) and in its own units, so by the linearity of GAE this is
     exactly the advantage of the penalised reward r - lam * dt * e (tested)."""
-    return adv[..., 0] - lam * reward_dt * adv[..., 1] / energy_scale
+    return adv[..., 0] - lam * reward_dt * adv[..., 1] / energy_value_coef
 
 
 def validate(args: Args) -> None:
     """One-line errors for bad values (tyro already checked the types and the choices)."""
     run_harness.check_ranges(
         args, at_least_1=("num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes", "disc_batch_size"),
-        positive=("learning_rate", "disc_learning_rate", "energy_scale", "init_noise_std", "stand_seconds", "walk_speed",
+        positive=("learning_rate", "disc_learning_rate", "energy_value_coef", "init_noise_std", "stand_seconds", "walk_speed",
                   "walk_distance"), unit_interval=("gamma", "gae_lambda"), finite_non_negative=("lam", "torque_penalty"),
         non_negative=("total_timesteps", "clip_coef", "ent_coef", "vf_coef", "max_grad_norm", "desired_kl",
                       "disc_grad_penalty", "style_coef", "checkpoint_every", "eval_every", "stand_burnin_s",
@@ -534,13 +537,13 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
         progress.update(global_step)
     ep = torch.cat(ended)  # one host copy per rollout
     ep = ep[ep[:, 0] > 0].cpu().numpy()
-    eps = {"r": list(ep[:, 1]), "l": list(ep[:, 2]), "e": list(ep[:, 3]), "physics_resets": int(unstable.item())}
-    if eps["r"]:
-        progress.update(global_step, **{"return": float(np.mean(eps["r"])),
-                                        "energy": float(np.sum(eps["e"]) / max(np.sum(eps["l"]), 1))})
+    episodes = {"r": list(ep[:, 1]), "l": list(ep[:, 2]), "e": list(ep[:, 3]), "physics_resets": int(unstable.item())}
+    if episodes["r"]:
+        progress.update(global_step, **{"return": float(np.mean(episodes["r"])),
+                                        "energy": float(np.sum(episodes["e"]) / max(np.sum(episodes["l"]), 1))})
     with torch.no_grad():
         last_v = L.critics(L.obs_rms(dev(obs)))
-    return obs, amp_prev, last_v, eps
+    return obs, amp_prev, last_v, episodes
 
 
 def flat_grads(losses, params) -> list[torch.Tensor]:
@@ -561,7 +564,7 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
         out = {"approx_kl": ((ratio - 1) - logratio).mean(), "clipfrac": ((ratio - 1.0).abs() > args.clip_coef).float().mean()}
     adv, signs = mb["adv"], torch.tensor([-1.0 if o == "energy" else 1.0 for o in objs], device=ratio.device)
     if args.method == "lambda":
-        adv, signs = scalarised_advantage(adv, args.lam, reward_dt, args.energy_scale).unsqueeze(-1), signs[:1]
+        adv, signs = scalarised_advantage(adv, args.lam, reward_dt, args.energy_value_coef).unsqueeze(-1), signs[:1]
     if args.norm_adv:
         adv = (adv - adv.mean(0)) / (adv.std(0) + 1e-8)
     adv = adv * signs  # every surrogate is maximised (energy's advantage enters negated)
@@ -630,10 +633,12 @@ def adapt_lr(L: Learner, args: Args, approx_kl: float) -> None:
         L.set_lr(min(1e-2, L.lr * 1.5))
 
 
-def log_iteration(writer, step: int, stats: dict, buf: Rollout, style, L: Learner, eps: dict, totals: dict, times) -> str:
-    """TensorBoard scalars of one iteration; returns the console line."""
+def log_iteration(writer, step: int, update_logs: dict, buf: Rollout, style, L: Learner, episodes: dict, totals: dict,
+                  times) -> str:
+    """TensorBoard scalars of one iteration (``update_logs``: name -> the values of every minibatch
+    update; ``episodes``: the ended episodes); returns the console line."""
     means = {k: torch.stack([torch.as_tensor(x, dtype=torch.float32) for x in v]).mean().item()
-             for k, v in stats.items()}
+             for k, v in update_logs.items()}
     for k, v in means.items():
         writer.add_scalar(k if k.startswith("pegrad/") else (f"disc/{k[5:]}" if k.startswith("disc_acc") else f"losses/{k}"), v, step)
     acc = 0.5 * (means["disc_acc_demo"] + means["disc_acc_policy"])
@@ -644,18 +649,19 @@ def log_iteration(writer, step: int, stats: dict, buf: Rollout, style, L: Learne
                    ("charts/energy_per_step", buf.energy.mean().item()), ("charts/rollout_seconds", times["rollout"]),
                    ("charts/update_seconds", times["update"]), ("charts/SPS", sps)):
         writer.add_scalar(tag, v, step)
-    if eps["r"]:
-        for tag, v in (("episodic_return", np.mean(eps["r"])), ("episodic_length", np.mean(eps["l"])), ("episodic_energy", np.mean(eps["e"])),
-                       ("episodic_energy_per_step", np.mean(np.asarray(eps["e"]) / np.maximum(eps["l"], 1)))):
+    if episodes["r"]:
+        for tag, v in (("episodic_return", np.mean(episodes["r"])), ("episodic_length", np.mean(episodes["l"])),
+                       ("episodic_energy", np.mean(episodes["e"])),
+                       ("episodic_energy_per_step", np.mean(np.asarray(episodes["e"]) / np.maximum(episodes["l"], 1)))):
             writer.add_scalar(f"charts/{tag}", float(v), step)
     return (f"step {step} SPS {sps} (rollout {times['rollout']:.1f}s update {times['update']:.1f}s) task_r/step "
             f"{buf.task.mean().item():.4f} style/step {style.mean().item():.4f} energy/step {buf.energy.mean().item():.2f} "
-            f"disc_acc {acc:.2f}" + (f" ep_return {np.mean(eps['r']):.2f} ep_len {np.mean(eps['l']):.0f}" if eps["r"] else ""))
+            f"disc_acc {acc:.2f}" + (f" ep_return {np.mean(episodes['r']):.2f} ep_len {np.mean(episodes['l']):.0f}" if episodes["r"] else ""))
 
 
 def main(args: Args) -> str:
     import envs
-    from envs.go2 import Go2VecEnv, load_demos
+    from envs.go2 import load_demos, make_vec_env
 
     args, ckpt = run_harness.resume_args(args, SCRIPT)
     if args.num_threads > 0:
@@ -663,8 +669,8 @@ def main(args: Args) -> str:
     run_harness.seed_everything(args.seed, args.torch_deterministic)
     device = torch.device(args.device) if args.device else run_harness.pick_device(args.cuda)
     on_device = args.env_backend == "warp"  # the warp backend takes and returns tensors on `device`
-    venv = Go2VecEnv(num_envs=args.num_envs, seed=args.seed, energy=args.energy, backend=args.env_backend,
-                     **({"device": str(device)} if on_device else {"num_threads": args.env_threads}), **env_options(args))
+    venv = make_vec_env(num_envs=args.num_envs, seed=args.seed, energy=args.energy, backend=args.env_backend,
+                        **({"device": str(device)} if on_device else {"num_threads": args.env_threads}), **env_options(args))
     reward_dt = float(venv.reward_dt_scale)  # the style reward is scaled like every env reward term
     demos = load_demos(args.demo_path)
     demo_rng, shuffle_rng = np.random.default_rng(args.seed + 12345), np.random.default_rng(args.seed + 54321)
@@ -718,7 +724,7 @@ def main(args: Args) -> str:
         if args.anneal_lr:
             L.set_lr((1.0 - (s["iteration"] - 1.0) / num_iterations) * args.learning_rate)
         t0 = time.time()
-        next_obs, amp_prev, last_v, eps = collect_rollout(venv, L, args, buf, next_obs, amp_prev, s["global_step"], progress)
+        next_obs, amp_prev, last_v, episodes = collect_rollout(venv, L, args, buf, next_obs, amp_prev, s["global_step"], progress)
         s["global_step"] += batch_size
         t1 = time.time()
         # ALGO LOGIC: style reward, per-objective rewards, GAE, then PPO epochs over minibatches
@@ -731,7 +737,7 @@ def main(args: Args) -> str:
         b = {"obs": buf.obs.reshape(batch_size, -1), "act": buf.act.reshape(batch_size, -1), "logp": buf.logp.reshape(-1),
              "adv": adv.reshape(batch_size, -1), "ret": ret.reshape(batch_size, -1), "val": buf.val.reshape(batch_size, -1)}
         amp_s, amp_s2 = buf.amp_s.reshape(-1, amp_dim), buf.amp_s2.reshape(-1, amp_dim)
-        stats = {}
+        update_logs = {}
         for epoch in range(args.update_epochs):
             perm = torch.as_tensor(shuffle_rng.permutation(batch_size), device=device)
             for start in range(0, batch_size, minibatch_size):
@@ -742,14 +748,14 @@ def main(args: Args) -> str:
                 d_out = update_disc(L, args, amp_s[pi], amp_s2[pi], *demos.sample_pairs(args.disc_batch_size, demo_rng))
                 s["totals"]["skipped_updates"] += sum(int(o.pop("skipped_updates")) for o in (a_out, c_out, d_out))
                 for k, v in {**a_out, **c_out, **d_out}.items():
-                    stats.setdefault(k, []).append(v)
+                    update_logs.setdefault(k, []).append(v)
                 adapt_lr(L, args, a_out["approx_kl"].item())
             if args.target_kl is not None and a_out["approx_kl"].item() > args.target_kl:
                 break
-        s["totals"]["physics_resets"] += eps["physics_resets"]
+        s["totals"]["physics_resets"] += episodes["physics_resets"]
         times.update(rollout=t1 - t0, update=time.time() - t1, steps=times["steps"] + batch_size,
                      train=times["train"] + time.time() - t0)
-        line = log_iteration(writer, s["global_step"], stats, buf, style, L, eps, s["totals"], times)
+        line = log_iteration(writer, s["global_step"], update_logs, buf, style, L, episodes, s["totals"], times)
         progress.write(f"iter {s['iteration']}/{num_iterations} {line}")
         if args.eval_every > 0 and s["global_step"] - s["last_eval_step"] >= args.eval_every:
             s["last_eval_step"] = s["global_step"]

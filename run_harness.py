@@ -152,10 +152,18 @@ def parse_cli(args_cls, argv=None, validate=None):
     return args
 
 
+def renamed_args(args_cls, stored: dict) -> dict:
+    """Stored arguments under today's names: a flag renamed after the checkpoint was written
+    (``RENAMED_ARGS``, old name -> new name, a class attribute of the Args) keeps its stored value."""
+    renames = getattr(args_cls, "RENAMED_ARGS", {})
+    return {(renames[k] if k in renames and renames[k] not in stored else k): v for k, v in stored.items()}
+
+
 def _stored_args(args_cls, stored: dict) -> dict:
     """The stored arguments a resumed run keeps. A flag added after the checkpoint was written
     takes the value its script ran with before the flag existed (``FORMER_DEFAULTS``, a class
     attribute of the Args), not today's default: a resumed run never changes algorithm."""
+    stored = renamed_args(args_cls, stored)
     names = {f.name for f in dataclasses.fields(args_cls)}
     former = {k: v for k, v in getattr(args_cls, "FORMER_DEFAULTS", {}).items() if k not in stored}
     return {k: (tuple(v) if isinstance(v, list) else v) for k, v in {**stored, **former}.items()

@@ -817,6 +817,19 @@ class Go2VecEnv(gym.vector.VectorEnv):
         self._task.sim.close()
 
 
+def make_vec_env(num_envs: int = 1, seed: int | None = 0, backend: str = "rollout", **options):
+    """The batched Go2 SaW env on ``backend``, one of :data:`VEC_BACKENDS`: ``"rollout"`` or
+    ``"loop"`` (C MuJoCo, numpy in and out: :class:`Go2VecEnv`) or ``"warp"`` (MuJoCo Warp on
+    ``device``, torch tensors in and out: :class:`envs.go2_warp.Go2WarpVecEnv`). ``options``: the
+    other keyword arguments of that class (``energy``, ``fixed_command``, ``model_options``, ...)."""
+    if backend not in VEC_BACKENDS:
+        raise _err(f"unknown backend {backend!r}; valid choices: {', '.join(VEC_BACKENDS)}")
+    if backend == "warp":
+        from envs.go2_warp import Go2WarpVecEnv  # Warp is imported only when its backend is asked for
+        return Go2WarpVecEnv(num_envs, seed, **options)
+    return Go2VecEnv(num_envs, seed, backend=backend, **options)
+
+
 # ------------------------------------------------------------------ single env (gymnasium)
 class Go2SaWEnv(gym.Env):
     """One Go2 SaW env (the ``go2-saw`` id). Same dynamics and random streams as env 0 of a

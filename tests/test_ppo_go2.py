@@ -333,6 +333,30 @@ def test_resume_continues_exactly(tmp_path):
         assert torch.equal(ca["actor"][name], cb["actor"][name])
 
 
+def test_checkpoint_from_before_the_energy_value_coef_rename_resumes(tmp_path):
+    """A checkpoint whose stored args still say ``energy_scale`` (the flag's name before it became
+    --energy-value-coef) resumes with that value, and continues exactly as an uninterrupted run."""
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    common = TINY + ["--method", "pegrad", "--eval-every", "0", "--checkpoint-every", "64", "--energy-value-coef", "2e-3"]
+    run(common + ["--total-timesteps", "192", "--run-dir", a])
+    run(common + ["--total-timesteps", "128", "--run-dir", b])
+    last = os.path.join(b, "checkpoints", "last.pt")
+    ck = torch.load(last, weights_only=False)
+    ck["args"]["energy_scale"] = ck["args"].pop("energy_value_coef")  # the old layout
+    torch.save(ck, last)
+    resumed = P.parse_args(["--resume", b, "--total-timesteps", "192"])
+    assert resumed.energy_value_coef == 2e-3
+    P.main(resumed)
+    sa, sb = scalars(a), scalars(b)
+    timing = ("charts/SPS", "charts/rollout_seconds", "charts/update_seconds")
+    keys = [k for k in sa if k[1] == 192 and k[0] not in timing]
+    assert len(keys) > 20 and ("losses/value_loss_energy", 192) in keys
+    for k in keys:
+        assert sa[k] == sb[k], (k, sa[k], sb[k])
+    new_args = torch.load(last, weights_only=False)["args"]
+    assert new_args["energy_value_coef"] == 2e-3 and "energy_scale" not in new_args
+
+
 # ------------------------------------------------------------------------------ CLI
 @pytest.mark.parametrize("argv, needle", [
     (["--method", "sgd"], "valid choices: pegrad, lambda, penalty, pegrad-chain"),
@@ -363,9 +387,9 @@ def test_warp_backend_run_writes_the_same_scalars(tmp_path):
     """A tiny run on the MuJoCo Warp backend (Warp's cpu device) logs the same scalar tags at the
     same steps as the C backend, all finite, and resumes from its own checkpoint."""
     try:
-        from envs.go2 import Go2VecEnv
+        from envs.go2 import make_vec_env
         import torch as _t
-        v = Go2VecEnv(num_envs=1, seed=0, backend="warp", device="cpu")
+        v = make_vec_env(num_envs=1, seed=0, backend="warp", device="cpu")
         v.reset()
         v.step(_t.zeros(1, 12))
     except Exception as e:  # noqa: BLE001
