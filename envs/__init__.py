@@ -6,6 +6,8 @@
     obs, r, terminated, truncated, info = env.step(env.action_space.sample())
     info["energy"], info["energy_abs_torque"], info["energy_mech_power"]
 
+    venv = envs.make_vec_env(num_envs=64, seed=0, backend="rollout")   # the batched Go2 (PPO)
+
 Env ids:
 * every dm_control suite task as ``domain-task`` (``dog-run``, ``quadruped-walk``,
   ``cheetah-run``, ``point_mass-easy``, ...);
@@ -39,6 +41,7 @@ __all__ = [
     "RecordEpisodeStatistics",
     "list_envs",
     "make_env",
+    "make_vec_env",
 ]
 
 #: the ten simulated tasks of the paper
@@ -136,6 +139,15 @@ def _register_all() -> None:
         if gid not in gym.registry:
             gym.register(id=gid, entry_point="envs:make_env", kwargs={"env_id": env_id, "record_stats": False},
                          disable_env_checker=False)
+
+
+def __getattr__(name: str):
+    """``envs.make_vec_env`` is :func:`envs.go2.make_vec_env` (the batched Go2 on every backend),
+    imported on first use so that ``import envs`` does not load MuJoCo."""
+    if name == "make_vec_env":
+        from envs.go2 import make_vec_env
+        return make_vec_env
+    raise AttributeError(f"module 'envs' has no attribute {name!r}")
 
 
 _register_all()

@@ -1,12 +1,13 @@
-"""MuJoCo Warp backend of the Go2 SaW task: ``Go2VecEnv(num_envs=N, backend="warp", device="cuda")``.
+"""MuJoCo Warp backend of the Go2 SaW task: ``make_vec_env(num_envs=N, backend="warp", device="cuda")``.
 
-    from envs.go2 import Go2VecEnv
-    venv = Go2VecEnv(num_envs=4096, seed=0, backend="warp", device="cuda")   # or device="cpu"
-    obs = venv.reset()                                    # torch (N, 48) float32 on the device
+    from envs.go2 import make_vec_env
+    venv = make_vec_env(num_envs=4096, seed=0, backend="warp", device="cuda")   # or device="cpu"
+    obs, info = venv.reset()                              # torch (N, 48) float32 on the device
     obs, reward, terminated, truncated, info = venv.step(actions)   # actions: (N, 12) tensor
 
-Same task, constants and API as the C backends of :mod:`envs.go2` (every constant is read from
-there; nothing is redefined here). What runs where:
+Same task, constants and contract as the C backends of :mod:`envs.go2`: every constant and the
+contract's base class are read from :mod:`envs.go2_task` (nothing is redefined here, and nothing
+of :mod:`envs.go2` is imported). What runs where:
 
 * **Warp (the device)**: the physics (``mujoco_warp.step``, 4 substeps per policy step), the PD
   law (the compiled model's affine servos, as on the C backends: ``tau = clip(Kp (q* - q) - Kd qd,
@@ -34,10 +35,10 @@ initial states, commands, pushes, noise and model parameters; ``sampler`` is the
 draws go through (tests swap in one that replays the C backend's streams). ``get_state`` returns
 CPU numpy arrays (checkpoints are device-independent).
 
-Model: the GPU-friendly variant :data:`envs.go2.GPU_MODEL_OPTIONS` by default (feet and base
+Model: the GPU-friendly variant :data:`envs.go2_task.GPU_MODEL_OPTIONS` by default (feet and base
 contacts only, 10 Newton iterations, 20 line-search iterations, no IMU sensors) with
-:data:`envs.go2.WARP_NCONMAX` contacts and :data:`envs.go2.WARP_NJMAX` constraint rows per world;
-``model_options`` overrides it (``{}`` = go2.xml as written).
+:data:`envs.go2_task.WARP_NCONMAX` contacts and :data:`envs.go2_task.WARP_NJMAX` constraint rows per world;
+``model_options`` overrides it (``{}`` = go2_task.xml as written).
 
 Kernel cache: Warp's own, ``$WARP_CACHE_PATH`` if set, else ``~/.cache/warp/<warp version>``
 (see :func:`kernel_cache_dir`). The first step on a machine compiles MuJoCo Warp's kernels (about
@@ -48,7 +49,6 @@ from __future__ import annotations
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import torch
 
@@ -60,8 +60,9 @@ wp.config.log_level = getattr(wp, "LOG_WARNING", 30)  # no "Module ... load" lin
 import mujoco  # noqa: E402
 import mujoco_warp as mjw  # noqa: E402
 
-from envs import go2  # noqa: E402
+from envs import go2_task  # noqa: E402
 from envs.energy import check_energy_mode, check_energy_weights  # noqa: E402
+from envs.errors import EnvError  # noqa: E402
 
 #: batched (one row per world) model fields: the randomised ones and the constants derived from them
 DR_FIELDS = ("geom_friction", "body_mass", "body_inertia")
@@ -142,29 +143,29 @@ class TorchSampler:
 
     def command(self, mask):
         n = self.n
-        zero = self._u((n,), 0.0, 1.0) < go2.ZERO_COMMAND_PROB
-        c = torch.stack([self._u((n,), *go2.COMMAND_RANGES[k]) for k in ("vx", "vy", "wz")], -1)
-        small = torch.hypot(c[:, 0], c[:, 1]) < go2.SMALL_COMMAND
+        zero = self._u((n,), 0.0, 1.0) < go2_task.ZERO_COMMAND_PROB
+        c = torch.stack([self._u((n,), *go2_task.COMMAND_RANGES[k]) for k in ("vx", "vy", "wz")], -1)
+        small = torch.hypot(c[:, 0], c[:, 1]) < go2_task.SMALL_COMMAND
         c = torch.cat([torch.where(small[:, None], 0.0, c[:, :2]), c[:, 2:]], -1)
         return torch.where(zero[:, None], 0.0, c)
 
     def reset(self, mask, randomize: bool, command: bool) -> dict:
         n, out = self.n, {}
         if randomize:
-            out["friction"] = self._u((n,), *go2.FRICTION_RANGE)
-            out["mass_scale"] = self._u((n, self.nbody), *go2.LINK_MASS_SCALE)
-            out["base_mass_add"] = self._u((n,), *go2.BASE_MASS_ADD)
-        out["joint"] = self._u((n, 12), -go2.INIT_JOINT_NOISE, go2.INIT_JOINT_NOISE)
-        out["vel"] = self._u((n, 6), -go2.INIT_VEL_NOISE, go2.INIT_VEL_NOISE)
+            out["friction"] = self._u((n,), *go2_task.FRICTION_RANGE)
+            out["mass_scale"] = self._u((n, self.nbody), *go2_task.LINK_MASS_SCALE)
+            out["base_mass_add"] = self._u((n,), *go2_task.BASE_MASS_ADD)
+        out["joint"] = self._u((n, 12), -go2_task.INIT_JOINT_NOISE, go2_task.INIT_JOINT_NOISE)
+        out["vel"] = self._u((n, 6), -go2_task.INIT_VEL_NOISE, go2_task.INIT_VEL_NOISE)
         if command:
             out["command"] = self.command(mask)
         return out
 
     def push(self, mask):
-        return self._u((self.n, 2), -go2.PUSH_VEL, go2.PUSH_VEL)
+        return self._u((self.n, 2), -go2_task.PUSH_VEL, go2_task.PUSH_VEL)
 
     def obs_noise(self, mask):
-        return self._u((self.n, go2.OBS_DIM), -1.0, 1.0)
+        return self._u((self.n, go2_task.OBS_DIM), -1.0, 1.0)
 
     def get_state(self):
         return self.gen.get_state()
@@ -246,10 +247,10 @@ class WarpSim:
     def __init__(self, num_envs: int, device: str, model_options: dict | None, batched_model: bool,
                  energy_weights: np.ndarray, graph: bool | None = None):
         self.n = int(num_envs)
-        opts = dict(go2.GPU_MODEL_OPTIONS) if model_options is None else dict(model_options)
+        opts = dict(go2_task.GPU_MODEL_OPTIONS) if model_options is None else dict(model_options)
         self.model_options = opts
-        self.mjm = go2.load_model(pd=True, **opts)
-        self.layout = go2._layout(self.mjm)
+        self.mjm = go2_task.load_model(pd=True, **opts)
+        self.layout = go2_task.sensor_layout(self.mjm)
         self.wp_device = wp.get_device(device)
         self.device = torch.device(wp.device_to_torch(self.wp_device))
         m = self.mjm
@@ -262,7 +263,7 @@ class WarpSim:
             # hitting the solver's iteration limit is silent in C MuJoCo too; keep the buffer warnings
             if hasattr(mjw, "OverflowType"):
                 self.m.opt.warn_overflow &= ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
-            self.d = mjw.put_data(m, d0, nworld=self.n, nconmax=go2.WARP_NCONMAX, njmax=go2.WARP_NJMAX)
+            self.d = mjw.put_data(m, d0, nworld=self.n, nconmax=go2_task.WARP_NCONMAX, njmax=go2_task.WARP_NJMAX)
             self._w = wp.array(np.asarray(energy_weights, np.float32), dtype=float)
             self._e_abs = wp.zeros(self.n, dtype=float)
             self._e_mech = wp.zeros(self.n, dtype=float)
@@ -299,11 +300,11 @@ class WarpSim:
         self.d.qacc_warmstart.zero_()   # as mujoco.rollout: every policy step starts cold
         for a in (self._e_abs, self._e_mech, self._tau_sq, self._contact, self._base):
             a.zero_()
-        for _ in range(go2.DECIMATION):
+        for _ in range(go2_task.DECIMATION):
             mjw.step(self.m, self.d)
             wp.launch(_accumulate, dim=self.n,
                       inputs=[self.d.actuator_force, self.d.actuator_velocity, self.d.sensordata, self._w,
-                              lay.s_touch.start, lay.s_base, go2.CONTACT_FORCE_MIN, 1.0 / go2.DECIMATION],
+                              lay.s_touch.start, lay.s_base, go2_task.CONTACT_FORCE_MIN, 1.0 / go2_task.DECIMATION],
                       outputs=[self._e_abs, self._e_mech, self._tau_sq, self._contact, self._base])
 
     def _streams(self):
@@ -338,12 +339,13 @@ class WarpSim:
 
 
 # ------------------------------------------------------------------ the batched env
-class Go2WarpVecEnv(go2.Go2VecEnv):
-    """The Go2 SaW task on MuJoCo Warp; build it as ``Go2VecEnv(..., backend="warp", device=...)``.
+class Go2WarpVecEnv(go2_task.Go2VecEnvBase):
+    """The Go2 SaW task on MuJoCo Warp; build it as ``make_vec_env(..., backend="warp", device=...)``.
 
-    Same constructor and methods as :class:`envs.go2.Go2VecEnv`; ``num_threads`` is ignored;
+    Same constructor and methods as :class:`envs.go2.Go2VecEnv` (the contract:
+    :class:`envs.go2_task.Go2VecEnvBase`); ``num_threads`` is ignored;
     ``device`` "cuda" (default when available) or "cpu" (Warp's CPU device); ``model_options``
-    (default :data:`envs.go2.GPU_MODEL_OPTIONS`); ``graph`` (replay a captured graph of the policy
+    (default :data:`envs.go2_task.GPU_MODEL_OPTIONS`); ``graph`` (replay a captured graph of the policy
     step, default True; False launches the kernels one by one, same results). Tensors in and out:
     see the module docstring."""
 
@@ -352,54 +354,31 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
                  energy_weights=None, backend: str = "warp", num_threads: int | None = None,
                  model_options: dict | None = None, device: str | None = None, graph: bool | None = None):
         if backend != "warp":
-            raise go2._err(f"Go2WarpVecEnv is the warp backend, got backend={backend!r}")
-        self.energy = check_energy_mode(energy)
+            raise EnvError(f"Go2WarpVecEnv is the warp backend, got backend={backend!r}")
+        energy = check_energy_mode(energy)
         w = check_energy_weights(energy_weights, 12)
-        if fixed_command is not None:
-            fc = np.asarray(fixed_command, dtype=np.float64).reshape(-1)
-            if fc.shape != (3,) or not np.all(np.isfinite(fc)):
-                raise go2._err(f"fixed_command must be None or 3 finite numbers (vx, vy, wz), got {fixed_command!r}")
-        n = int(num_envs)
-        if n < 1:
-            raise go2._err(f"num_envs must be >= 1, got {num_envs!r}")
+        fc = go2_task.check_fixed_command(fixed_command)
+        n = go2_task.check_num_envs(num_envs)
         device = default_device() if device is None else str(device)
         if device.split(":")[0] not in ("cuda", "cpu"):
-            raise go2._err(f"unknown device {device!r} for the warp backend; valid choices: cuda, cpu")
-        self.num_envs = n
+            raise EnvError(f"unknown device {device!r} for the warp backend; valid choices: cuda, cpu")
+        super().__init__(n, energy, "warp")  # the contract attributes, as on the C backends
         self.domain_randomization = bool(domain_randomization)
         self.obs_noise = bool(obs_noise)
         self.sim = WarpSim(n, device, model_options, self.domain_randomization, w, graph=graph)
         self.device = dev = self.sim.device
         f32 = dict(dtype=torch.float32, device=dev)
-        self.fixed_command = None if fixed_command is None else torch.as_tensor(fc, **f32)
-        # contract attributes: the same constants as the C backends
-        self.obs_dim, self.act_dim, self.amp_obs_dim = go2.OBS_DIM, go2.ACT_DIM, go2.AMP_OBS_DIM
-        self.dt, self.sim_dt, self.decimation = go2.DT, go2.SIM_DT, go2.DECIMATION
-        self.kp, self.kd, self.action_scale, self.action_clip = go2.KP, go2.KD, go2.ACTION_SCALE, go2.ACTION_CLIP
-        self.default_dof_pos = go2.DEFAULT_DOF_POS.copy()
-        self.torque_limits = go2.TORQUE_LIMITS.copy()
-        self.obs_scales = dict(go2.OBS_SCALES)
-        self.reward_weights = dict(go2.REWARD_WEIGHTS)
-        self.reward_dt_scale = go2.DT
-        self.max_episode_steps = go2.MAX_EPISODE_STEPS
-        self.joint_names = go2.JOINT_NAMES
-        self.backend = "warp"
-        # gymnasium.vector.VectorEnv attributes, as the C backends set them
-        self.metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
-        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (go2.OBS_DIM,), np.float32)
-        self.single_action_space = gym.spaces.Box(-go2.ACTION_CLIP, go2.ACTION_CLIP, (go2.ACT_DIM,), np.float32)
-        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, n)
-        self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+        self.fixed_command = None if fc is None else torch.as_tensor(fc, **f32)
         # task constants on the device
         lay = self.sim.layout
         self._qpos_adr = torch.as_tensor(lay.qpos_adr, device=dev)
         self._dof_adr = torch.as_tensor(lay.dof_adr, device=dev)
-        self._q_to_act = torch.as_tensor(go2.QPOS_TO_ACT, device=dev)
-        self._default = torch.as_tensor(go2.DEFAULT_DOF_POS, **f32)
-        self._noise_vec = torch.as_tensor(go2.obs_noise_vector(), **f32)
-        self._cmd_scale = torch.as_tensor(go2.OBS_SCALES["commands"], **f32)
-        self._weights_dt = {k: v * go2.DT for k, v in go2.REWARD_WEIGHTS.items()}
-        self.h0 = go2._standing_height(self.sim.mjm, lay) + go2.INIT_CLEARANCE
+        self._q_to_act = torch.as_tensor(go2_task.QPOS_TO_ACT, device=dev)
+        self._default = torch.as_tensor(go2_task.DEFAULT_DOF_POS, **f32)
+        self._noise_vec = torch.as_tensor(go2_task.obs_noise_vector(), **f32)
+        self._cmd_scale = torch.as_tensor(go2_task.OBS_SCALES["commands"], **f32)
+        self._weights_dt = {k: v * go2_task.DT for k, v in go2_task.REWARD_WEIGHTS.items()}
+        self.h0 = go2_task.standing_height(self.sim.mjm, lay) + go2_task.INIT_CLEARANCE
         mjm = self.sim.mjm
         self._base_body = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_BODY, "base")
         self._base_mass = torch.as_tensor(mjm.body_mass, **f32)
@@ -479,7 +458,7 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
 
     def _observe(self, mask: torch.Tensor) -> torch.Tensor:
         """Observations (N, 48) of every env; noise drawn for the envs of ``mask``."""
-        s, sc = self.sim, go2.OBS_SCALES
+        s, sc = self.sim, go2_task.OBS_SCALES
         _, lin_b, ang_b, grav_b = self._base_quantities()
         obs = torch.cat([lin_b * sc["lin_vel"], ang_b * sc["ang_vel"], grav_b * sc["gravity"],
                          self.commands_t * self._cmd_scale, (s.qpos[:, self._qpos_adr] - self._default) * sc["dof_pos"],
@@ -502,10 +481,10 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
     # ---- the step
     def step(self, actions):
         n, s, W = self.num_envs, self.sim, self._weights_dt
-        a = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(n, go2.ACT_DIM)
+        a = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(n, go2_task.ACT_DIM)
         bad_action = ~torch.isfinite(a).all(-1)  # simulated with a zero action, then ended (as the C backends)
-        a = torch.where(bad_action[:, None], 0.0, a).clamp(-go2.ACTION_CLIP, go2.ACTION_CLIP)
-        targets = self._default + go2.ACTION_SCALE * a
+        a = torch.where(bad_action[:, None], 0.0, a).clamp(-go2_task.ACTION_CLIP, go2_task.ACTION_CLIP)
+        targets = self._default + go2_task.ACTION_SCALE * a
         s.step(targets[:, self._q_to_act])
         self.last_actions.copy_(a)
         self.episode_step += 1
@@ -519,13 +498,13 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
         contact_filt = contact | self.last_contact
         self.last_contact = contact
         first_contact = (self.air_time > 0.0) & contact_filt
-        self.air_time += go2.DT
+        self.air_time += go2_task.DT
         cmd = self.commands_t
-        moving = torch.hypot(cmd[:, 0], cmd[:, 1]) > go2.AIR_TIME_COMMAND_MIN
-        air = ((self.air_time - go2.AIR_TIME_THRESHOLD) * first_contact).sum(-1) * moving
+        moving = torch.hypot(cmd[:, 0], cmd[:, 1]) > go2_task.AIR_TIME_COMMAND_MIN
+        air = ((self.air_time - go2_task.AIR_TIME_THRESHOLD) * first_contact).sum(-1) * moving
         self.air_time *= ~contact_filt
 
-        sig = go2.TRACKING_SIGMA
+        sig = go2_task.TRACKING_SIGMA
         terms = {
             "lin_vel_xy": torch.exp(-((cmd[:, :2] - lin_b[:, :2]) ** 2).sum(-1) / sig),
             "ang_vel_yaw": torch.exp(-((cmd[:, 2] - ang_b[:, 2]) ** 2) / sig),
@@ -536,11 +515,11 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
             "torque": tau_sq,
         }
         terms = {k: v * W[k] for k, v in terms.items()}
-        reward = sum(terms[k] for k in go2.TASK_REWARD_TERMS)
+        reward = sum(terms[k] for k in go2_task.TASK_REWARD_TERMS)
 
         base_contact = s.base_contact.bool()
-        terminated = base_contact | (roll.abs() > go2.MAX_ROLL) | (pitch.abs() > go2.MAX_PITCH) | \
-            (height < go2.MIN_BASE_HEIGHT)
+        terminated = base_contact | (roll.abs() > go2_task.MAX_ROLL) | (pitch.abs() > go2_task.MAX_PITCH) | \
+            (height < go2_task.MIN_BASE_HEIGHT)
         # faults end the episode (terminated, info["physics_unstable"]) as on the C backends; no host sync
         unstable = bad_action | ~torch.isfinite(s.qpos).all(-1) | ~torch.isfinite(s.qvel).all(-1) | \
             ~(torch.isfinite(e_abs) & torch.isfinite(e_mech) & torch.isfinite(tau_sq))
@@ -548,7 +527,7 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
         terms = {k: torch.where(unstable, 0.0, torch.nan_to_num(v)) for k, v in terms.items()}
         reward = torch.where(unstable, 0.0, reward)
         e_abs, e_mech, tau_sq = (torch.where(unstable, 0.0, x) for x in (e_abs, e_mech, tau_sq))
-        truncated = (self.episode_step >= go2.MAX_EPISODE_STEPS) & ~terminated
+        truncated = (self.episode_step >= go2_task.MAX_EPISODE_STEPS) & ~terminated
         energy = e_mech if self.energy == "mech_power" else e_abs  # gear 1: abs_torque == abs_actuator_force
         self.ep_return += reward
         self.ep_energy += energy
@@ -556,10 +535,10 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
 
         alive = ~(terminated | truncated)
         if self.fixed_command is None:
-            res = alive & (self.episode_step % go2.COMMAND_RESAMPLE_STEPS == 0)
+            res = alive & (self.episode_step % go2_task.COMMAND_RESAMPLE_STEPS == 0)
             self.commands_t.copy_(torch.where(res[:, None], self.sampler.command(res), self.commands_t))
         if self.domain_randomization:
-            push = alive & (self.episode_step % go2.PUSH_STEPS == 0)
+            push = alive & (self.episode_step % go2_task.PUSH_STEPS == 0)
             s.qvel[:, 0:2] = torch.where(push[:, None], self.sampler.push(push), s.qvel[:, 0:2])
 
         obs = self._observe(self._all)
@@ -601,7 +580,7 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
         """Set the randomised model fields of every world: geom friction (N, ngeom, 3), body mass
         (N, nbody), body inertia (N, nbody, 3); then recompute the derived constants."""
         if not self.domain_randomization:
-            raise go2._err("set_model_params needs domain_randomization=True (batched model fields)")
+            raise EnvError("set_model_params needs domain_randomization=True (batched model fields)")
         s = self.sim
         for dst, x in ((s.geom_friction, friction), (s.body_mass, body_mass), (s.body_inertia, body_inertia)):
             if x is not None:
@@ -626,9 +605,9 @@ class Go2WarpVecEnv(go2.Go2VecEnv):
 
     def set_state(self, st: dict) -> None:
         if st.get("backend") != "warp":
-            raise go2._err("this state is not from the warp backend (backends keep different states)")
+            raise EnvError("this state is not from the warp backend (backends keep different states)")
         if st["qpos"].shape[0] != self.num_envs:
-            raise go2._err(f"saved state holds {st['qpos'].shape[0]} envs, this env has {self.num_envs}")
+            raise EnvError(f"saved state holds {st['qpos'].shape[0]} envs, this env has {self.num_envs}")
         for k in self._TASK_TENSORS:
             getattr(self, k).copy_(torch.as_tensor(st[k], device=self.device))
         self.fixed_command = None if st["fixed_command"] is None else \

@@ -38,7 +38,7 @@ def raw_rate(seconds: float, action_std: float) -> float:
     """mj_step/s of one MjData; PD targets q_default + 0.25 a, a ~ N(0, action_std) new every 4 substeps."""
     m = go2.load_model()
     d = mujoco.MjData(m)
-    lay = go2._layout(m)
+    lay = go2.sensor_layout(m)
     d.qpos[2], d.qpos[3] = 0.3, 1.0
     d.qpos[lay.qpos_adr] = go2.DEFAULT_DOF_POS
     rng = np.random.default_rng(0)
@@ -60,7 +60,7 @@ def raw_rate(seconds: float, action_std: float) -> float:
 
 def vec_rate(n_envs: int, backend: str, seconds: float, threads=None, device=None) -> float:
     kw = {"device": device} if backend == "warp" else {"num_threads": threads}
-    venv = go2.Go2VecEnv(num_envs=n_envs, seed=0, backend=backend, **kw)
+    venv = go2.make_vec_env(num_envs=n_envs, seed=0, backend=backend, **kw)
     venv.reset()
     rng = np.random.default_rng(0)
     acts = rng.normal(0, ACTION_STD, (64, n_envs, 12))

@@ -31,9 +31,9 @@ sys.path.insert(0, ROOT)
 
 
 def raw_sim_sps(num_envs: int, steps: int, threads, backend: str = "rollout", device=None) -> float:
-    from envs.go2 import Go2VecEnv
+    from envs.go2 import make_vec_env
     kw = {"device": device} if backend == "warp" else {"num_threads": threads}
-    venv = Go2VecEnv(num_envs=num_envs, seed=0, backend=backend, **kw)
+    venv = make_vec_env(num_envs=num_envs, seed=0, backend=backend, **kw)
     venv.reset()
     rng = np.random.default_rng(0)
     acts = rng.normal(size=(8, num_envs, 12))

@@ -46,7 +46,7 @@ def test_order_mapping_round_trip_and_matches_model():
     np.testing.assert_array_equal(go2.to_actuator_order(go2.to_qpos_order(x)), x)
     assert sorted(go2.QPOS_TO_ACT.tolist()) == list(range(12)) and not np.array_equal(go2.QPOS_TO_ACT, np.arange(12))
     m = go2.load_model()
-    lay = go2._layout(m)
+    lay = go2.sensor_layout(m)
     # joints in qpos order occupy consecutive qpos slots 7..18 in the model
     np.testing.assert_array_equal(lay.qpos_adr, np.arange(7, 19))
     for a in range(12):
@@ -60,7 +60,7 @@ def test_order_mapping_round_trip_and_matches_model():
 def test_pd_torque_formula_and_clipping():
     m = go2.load_model()
     d = mujoco.MjData(m)
-    lay = go2._layout(m)
+    lay = go2.sensor_layout(m)
     rng = np.random.default_rng(0)
     d.qpos[2], d.qpos[3] = 0.4, 1.0
     d.qpos[lay.qpos_adr] = go2.DEFAULT_DOF_POS + rng.uniform(-0.2, 0.2, 12)
@@ -271,6 +271,15 @@ def test_check_env_and_make_env():
         envs.make_env("go2-run")
     with pytest.raises(envs.EnvError, match="valid choices"):
         go2.Go2VecEnv(2, backend="gpu")
+    with pytest.raises(envs.EnvError, match="unknown backend 'gpu'; valid choices: rollout, loop, warp$"):
+        go2.make_vec_env(2, backend="gpu")
+    with pytest.raises(envs.EnvError, match=r"make_vec_env\(backend='warp'"):  # the C class is not a dispatcher
+        go2.Go2VecEnv(2, 0, "abs_torque", None, True, True, None, "warp")
+    for backend in ("rollout", "loop"):
+        v = go2.make_vec_env(2, seed=0, backend=backend, num_threads=1)
+        assert type(v) is go2.Go2VecEnv and v.backend == backend and v.num_envs == 2
+        v.close()
+    assert envs.make_vec_env is go2.make_vec_env
     with pytest.raises(ValueError, match="valid choices"):
         go2.make("saw", energy="joules")
 
@@ -427,7 +436,7 @@ def test_leg_ik_inverts_fk_and_matches_model():
     rng = np.random.default_rng(0)
     m = go2.load_model()
     d = mujoco.MjData(m)
-    lay = go2._layout(m)
+    lay = go2.sensor_layout(m)
     q = go2.DEFAULT_DOF_POS + rng.uniform(-0.4, 0.4, 12)
     d.qpos[3] = 1.0
     d.qpos[lay.qpos_adr] = q
@@ -451,7 +460,7 @@ def test_demo_data_shape_rate_limits():
     names = [c["name"] for c in demos.meta["clips"]]
     assert "stand" in names and "walk_0.50" in names
     m = go2.load_model()
-    lay = go2._layout(m)
+    lay = go2.sensor_layout(m)
     lo = m.jnt_range[[m.joint(j).id for j in go2.JOINT_NAMES], 0]
     hi = m.jnt_range[[m.joint(j).id for j in go2.JOINT_NAMES], 1]
     q = demos.frames[:, :12]
@@ -537,7 +546,7 @@ def warp_backend():
     try:
         import torch
         from envs import go2_warp
-        v = go2.Go2VecEnv(num_envs=1, seed=0, backend="warp", device="cpu")  # DR + noise: every kernel
+        v = go2.make_vec_env(num_envs=1, seed=0, backend="warp", device="cpu")  # DR + noise: every kernel
         v.reset()
         v.step(torch.zeros(1, 12))
     except Exception as e:  # noqa: BLE001 (any failure to import, build or compile means: no Warp here)
@@ -617,8 +626,17 @@ def test_warp_matches_rollout_backend(warp_backend, device):
     import torch
     n, seed = 4, 3
     c = go2.Go2VecEnv(num_envs=n, seed=seed, backend="rollout", num_threads=1, model_options=go2.GPU_MODEL_OPTIONS)
-    w = go2.Go2VecEnv(num_envs=n, seed=seed, backend="warp", device=device)
-    assert isinstance(w, warp_backend.Go2WarpVecEnv) and isinstance(w, go2.Go2VecEnv)
+    w = go2.make_vec_env(num_envs=n, seed=seed, backend="warp", device=device)
+    assert isinstance(w, warp_backend.Go2WarpVecEnv) and isinstance(w, go2.Go2VecEnvBase)
+    assert isinstance(c, go2.Go2VecEnv) and isinstance(c, go2.Go2VecEnvBase)
+    contract = ("num_envs", "energy", "metadata", "single_observation_space", "single_action_space", "observation_space",
+                "action_space", "obs_dim", "act_dim", "amp_obs_dim", "dt", "sim_dt", "decimation", "kp", "kd",
+                "action_scale", "action_clip", "obs_scales", "reward_weights", "reward_dt_scale",
+                "max_episode_steps", "joint_names")
+    for name in contract:  # set once, by the base class, for both backends
+        assert getattr(w, name) == getattr(c, name), name
+    assert np.array_equal(w.default_dof_pos, c.default_dof_pos) and np.array_equal(w.torque_limits, c.torque_limits)
+    assert (w.backend, c.backend) == ("warp", "rollout")
     assert w.sim.model_options == go2.GPU_MODEL_OPTIONS and w.device.type == device
     w.sampler = _ReplayCStreams(seed, n, w.nbody, w.device)
     (oc, _), (ow, info0) = c.reset(), w.reset()
@@ -674,7 +692,7 @@ def test_warp_standing_and_demo_replay(warp_backend):
     demonstration generator (make_go2_demos) and reaches its speed without falling."""
     import torch
     import make_go2_demos as gen
-    w = go2.Go2VecEnv(num_envs=2, seed=1, backend="warp", device="cpu", domain_randomization=False, obs_noise=False)
+    w = go2.make_vec_env(num_envs=2, seed=1, backend="warp", device="cpu", domain_randomization=False, obs_noise=False)
     w.reset()
     cmd = np.array([0.5, 0.0, 0.0])
     w.set_command(np.array([[0.0, 0.0, 0.0], cmd]))
@@ -704,7 +722,7 @@ def test_warp_standing_and_demo_replay(warp_backend):
 
 def test_warp_contract_and_state_round_trip(warp_backend):
     import torch
-    w = go2.Go2VecEnv(num_envs=2, seed=0, backend="warp", device="cpu", fixed_command=(0.5, 0.0, 0.0))
+    w = go2.make_vec_env(num_envs=2, seed=0, backend="warp", device="cpu", fixed_command=(0.5, 0.0, 0.0))
     obs, _ = w.reset()
     assert obs.shape == (2, 48) and obs.device.type == "cpu" and w.device.type == "cpu"
     assert w.single_observation_space.shape == (48,) and w.action_space.shape == (2, 12)
@@ -724,7 +742,7 @@ def test_warp_contract_and_state_round_trip(warp_backend):
     acts = torch.as_tensor(rng.normal(0, 0.5, (10, 2, 12)), dtype=torch.float32)
     st = w.get_state()
     first = [w.step(a) for a in acts]
-    w2 = go2.Go2VecEnv(num_envs=2, seed=99, backend="warp", device="cpu")
+    w2 = go2.make_vec_env(num_envs=2, seed=99, backend="warp", device="cpu")
     w2.reset()
     w2.set_state(st)
     for a, (o, r, *_rest) in zip(acts, first):
@@ -734,7 +752,7 @@ def test_warp_contract_and_state_round_trip(warp_backend):
     # the replayed graph of a policy step (the default) and kernel-by-kernel launches agree exactly
     runs = []
     for graph in (True, False):
-        g = go2.Go2VecEnv(num_envs=2, seed=5, backend="warp", device="cpu", graph=graph)
+        g = go2.make_vec_env(num_envs=2, seed=5, backend="warp", device="cpu", graph=graph)
         runs.append(torch.stack([g.reset()[0]] + [g.step(a)[0] for a in acts[:5]]))
     torch.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
     bad = torch.zeros(2, 12)
@@ -743,6 +761,6 @@ def test_warp_contract_and_state_round_trip(warp_backend):
     assert te.tolist() == [False, True] and info["physics_unstable"].tolist() == [False, True]
     assert info["_final_obs"][1] and torch.isfinite(obs).all() and rew[1] == 0 and info["energy"][1] == 0
     with pytest.raises(envs.EnvError, match="valid choices: cuda, cpu"):
-        go2.Go2VecEnv(num_envs=1, backend="warp", device="tpu")
+        go2.make_vec_env(num_envs=1, backend="warp", device="tpu")
     with pytest.raises(envs.EnvError, match="needs backend='warp'"):
         go2.Go2VecEnv(num_envs=1, device="cuda")
