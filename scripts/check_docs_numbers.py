@@ -7,7 +7,8 @@
 
 Numbers: every line of a page that links a results file (a linked ``.md`` or ``.csv`` with a
 ``results`` folder in its path, e.g. ``docs/results/.../summary.md``) is checked against the files
-it links, and only against those. In such a line
+it links, and only against those; the rows of a table also against the files that the paragraph
+right above the table (its caption) links. In such a line
 
 * a number with a unit, ``−58 %`` or ``1.22×`` (a range ``1.00–1.22×`` counts as both ends), and a
   number with a decimal point, ``1.71``, must equal a number of a cited file rounded to the digits
@@ -98,13 +99,33 @@ def matches(text: str, values: list[float]) -> bool:
     return any(abs(v - t) <= tol for v in values)
 
 
+def scopes(lines: list[str], page: Path) -> list[list[Path]]:
+    """The results files each line is checked against: those the line links; a table's rows also
+    those of the paragraph right above the table (its caption, blank lines between allowed)."""
+    out, caption, table_sources, prev = [], [], None, ""
+    for line in lines:
+        own = cited_results(line, page)
+        if line.lstrip().startswith("|"):
+            if table_sources is None:  # the first row: the caption is the paragraph above
+                table_sources = caption
+            out.append(own + table_sources)
+        else:
+            table_sources = None
+            if line.strip():  # a paragraph's line: a new paragraph after a blank line or a table
+                caption = caption + own if prev.strip() and not prev.lstrip().startswith("|") else own
+            out.append(own)
+        prev = line
+    return out
+
+
 def check_numbers(page: Path) -> list[str]:
     """One message per stated number that none of the line's cited results files holds."""
     errors = []
-    for i, line in enumerate(page.read_text(encoding="utf-8").splitlines(), 1):
-        sources = cited_results(line, page)
+    lines = page.read_text(encoding="utf-8").splitlines()
+    for i, (line, sources) in enumerate(zip(lines, scopes(lines, page)), 1):
         if not sources:
             continue
+        sources = list(dict.fromkeys(sources))
         values = [v for s in sources for v in source_numbers(s)]
         pairs = set().union(*(score_pairs(s) for s in sources))
         nums, score = claims(line)
