@@ -24,6 +24,16 @@ CUDA-graph capture; CUDA only). ``--device cuda`` runs it all on the GPU, with
 ``torch.cuda.synchronize()`` around every timed region (else only the kernel
 launches would be timed). The cudagraphs mode has not been run on a GPU yet.
 
+Part 1c (``--table``), the CPU speed table: ``sac_lambda.py --lam 0`` and ``sac_pegrad.py``
+(default flags) at ``--table-hidden`` widths (default 64, 256) and ``--table-threads`` torch
+threads (default 1, 2), eager and ``--compile``, the scripts' own steps (one critic + one actor
+step per env step, as the loop averages them) on the ``--obs-dim``/``--act-dim`` shapes: ms per
+env step (process CPU time and wall time, the modes interleaved over ``--repeats`` rounds),
+updates/s, the compile time (first calls minus steady state), the update's FLOPs
+(``FlopCounterMode``), the GFLOP/s it achieves, and the GFLOP/s this machine's matmuls reach at
+exactly the update's matmul shapes (every mm/bmm/baddbmm/addmm of one step, recorded and
+replayed alone, in the same run): the update's fraction of the compute bound.
+
 Part 2 (``--sps``): full training-loop steps/s of the three scripts side by
 side on one env (TensorBoard ``charts/SPS`` at the end of each run; the
 warm-up steps are identical for all three), in alternating rounds, and the
@@ -96,6 +106,116 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
                 one()
             out[(name, mode)] = float(np.median([timeit(one, iters) for _ in range(repeats)]))
     return out
+
+
+def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
+    """The script's two steps (``sac_common.make_steps``) on a filled random buffer."""
+    import sac_common
+
+    torch.manual_seed(0)
+    args = mod.Args(arch=arch, hidden_dim=hidden, batch_size=batch, compile=mode == "compile", cuda=False, **extra)
+    L = mod.Learner(args, obs_dim, act_dim, DEVICE)
+    L.energy_scale.fill_(1.0)
+    rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE)
+    rb.data.normal_()
+    rb.data[:, -1] = 0.0  # not terminal
+    rb.size, rb.pos = 10_000, 0
+    rb.size_t.fill_(10_000.0)
+    norm = sac_common.ObsNormalizer(obs_dim, device=DEVICE)
+    critic, actor = sac_common.make_steps(args, L, rb, norm.torch_stats(), mod.update_critics, mod.update_actor)
+
+    def one():
+        critic()
+        actor()
+
+    return one
+
+
+def _strided_like(shape, stride) -> torch.Tensor:
+    """Random values with these shape and strides (stride 0 too, as broadcast gradients have)."""
+    n = 1 + sum((d - 1) * st for d, st in zip(shape, stride)) if all(shape) else 0
+    return torch.randn(max(n, 1)).as_strided(shape, stride)
+
+
+def _matmul_bound(fn) -> tuple[float, float]:
+    """(FLOPs, seconds at this machine's own matmul speed) of the matmuls one call of ``fn`` runs:
+    every aten mm/bmm/baddbmm/addmm is recorded with its shapes and strides, then replayed alone."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils.flop_counter import FlopCounterMode
+
+    ops = {torch.ops.aten.mm.default, torch.ops.aten.bmm.default, torch.ops.aten.baddbmm.default,
+           torch.ops.aten.addmm.default}
+    seen = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func in ops:
+                seen.append((func, [(a.shape, a.stride()) if isinstance(a, torch.Tensor) else a for a in args]))
+            return func(*args, **(kwargs or {}))
+
+    fc = FlopCounterMode(display=False)
+    with fc, Record():
+        fn()
+    flops = fc.get_total_flops()
+    replay = []
+    for func, spec in seen:
+        args = [_strided_like(*x) if isinstance(x, tuple) and len(x) == 2 and isinstance(x[0], torch.Size) else x
+                for x in spec]
+        replay.append((func, args))
+
+    def all_mm():
+        for func, args in replay:
+            func(*args)
+
+    all_mm()
+    best = min(timeit(all_mm, 5) for _ in range(3)) / 1e3
+    return float(flops), best
+
+
+def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: int, repeats: int) -> None:
+    """Part 1c: the CPU speed table (see the module docstring)."""
+    scripts = (("lambda --lam 0", sac_lambda, {"lam": 0.0}), ("pegrad (default)", sac_pegrad, {"diag_every": 0}))
+    print(f"\n[cpu table] obs {obs_dim}, act {act_dim}, batch {batch}, --arch mlp; one critic + one actor step "
+          f"per env step; median of {repeats} rounds x {iters} steps, the modes interleaved")
+    print(f"  {'script':<17}{'hidden':>6}{'thr':>4}{'mode':>9}{'cpu ms':>8}{'wall ms':>8}{'upd/s':>7}{'x eager':>8}"
+          f"{'compile s':>10}{'GFLOP':>7}{'GF/s':>6}{'bound':>6}{'of bound':>9}")
+    for hidden in hiddens:
+        for nt in threads:
+            torch.set_num_threads(nt)
+            fns, ctime = {}, {}
+            for name, mod, extra in scripts:
+                for mode in ("eager", "compile"):
+                    torch._dynamo.reset()
+                    fn = _learner_steps(mod, extra, "mlp", hidden, obs_dim, act_dim, batch, mode)
+                    t0 = time.perf_counter()
+                    fn()
+                    first = time.perf_counter() - t0
+                    for _ in range(5):  # the second graph (diagnostic steps are off) and warm caches
+                        fn()
+                    steady = timeit(fn, iters) / 1e3
+                    ctime[(name, mode)] = first - steady
+                    # dynamo's cache is global: recompile-free reuse needs each compiled fn kept alive,
+                    # and a reset() would drop the others, so time each right after its build
+                    cpu, wall = [], []
+                    for _ in range(repeats):
+                        c0, w0 = time.process_time(), time.perf_counter()
+                        for _ in range(iters):
+                            fn()
+                        cpu.append((time.process_time() - c0) / iters * 1e3)
+                        wall.append((time.perf_counter() - w0) / iters * 1e3)
+                    fns[(name, mode)] = (float(np.median(cpu)), float(np.median(wall)))
+                    if mode == "eager":
+                        flops, t_mm = _matmul_bound(fn)
+                        ctime[(name, "flops")], ctime[(name, "bound")] = flops, flops / t_mm / 1e9
+            for name, _, _ in scripts:
+                e_cpu = fns[(name, "eager")][0]
+                flops, bound = ctime[(name, "flops")], ctime[(name, "bound")]
+                for mode in ("eager", "compile"):
+                    c, w = fns[(name, mode)]
+                    gfs = flops / (c / 1e3) / 1e9
+                    comp = f"{ctime[(name, mode)]:10.1f}" if mode == "compile" else f"{'-':>10}"
+                    print(f"  {name:<17}{hidden:>6}{nt:>4}{mode:>9}{c:8.2f}{w:8.2f}{1e3 / c:7.0f}{e_cpu / c:8.2f}"
+                          f"{comp}{flops / 1e9:7.3f}{gfs:6.1f}{bound:6.1f}{gfs / bound:8.0%}")
 
 
 def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: int, iters: int, repeats: int):
@@ -238,6 +358,9 @@ def main() -> None:
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--modes", nargs="*", default=[], choices=["eager", "compile", "cudagraphs"],
                    help="also time the scripts' own steps in these modes (part 1b)")
+    p.add_argument("--table", action="store_true", help="the CPU speed table (part 1c) only")
+    p.add_argument("--table-hidden", type=int, nargs="+", default=[64, 256])
+    p.add_argument("--table-threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--sps", action="store_true", help="also measure full training-loop SPS of the three scripts")
     p.add_argument("--sps-env", default="cheetah-run")
     p.add_argument("--sps-arch", default="mlp")
@@ -254,6 +377,9 @@ def main() -> None:
         torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, obs {a.obs_dim}, act {a.act_dim}, "
           f"batch {a.batch_size}, hidden {a.hidden_dim}")
+    if a.table:
+        cpu_table(a.obs_dim, a.act_dim, a.batch_size, a.table_hidden, a.table_threads, a.iters, a.repeats)
+        return
     for arch in a.archs:
         with DEVICE:  # part 1 on the chosen device
             t, exact = update_benchmarks(arch, a.obs_dim, a.act_dim, a.batch_size, a.hidden_dim, a.iters, a.repeats)
