@@ -22,9 +22,14 @@ The selected policy of a run (``--select``) is ``best``: the evaluation with the
 return, whose energy is the energy measured in that same evaluation (the paper's checkpoint
 choice, ``checkpoints/best.pt``), ``final``: the last evaluation, or ``tail``: the mean return
 and mean energy of the evaluations in the second half of training (the last ceil(n/2) of n; less
-noisy than one evaluation of a run that has not converged). Without ``eval/*`` scalars,
+noisy than one evaluation of a run that has not converged), or ``auc``: the normalised area under the
+return curve and under the energy curve (a trapezoid over the run's evaluation steps, divided by
+the steps it spans, the last evaluation's step less the first's: the curve's mean over training, in
+the units of the return and the energy; a method that reaches Base's return later has a smaller
+AUC at the same final return). Without ``eval/*`` scalars,
 ``final`` is the mean of the last ``--last-k`` training episodes, ``best`` the best such
-window and ``tail`` the mean of the second half of the training episodes. A resumed run may log again from its checkpoint's step: when a run's steps go back,
+window, ``tail`` the mean of the second half of the training episodes and ``auc`` the trapezoid
+over the training episodes (those ending at one step averaged first). A resumed run may log again from its checkpoint's step: when a run's steps go back,
 what it had logged from that step on is dropped (the resumed session's values win).
 
 Every call also writes ``runs.csv``: the points each run contributed (task, method, seed,
@@ -202,14 +207,36 @@ def _at_steps(steps_src, values_src, steps) -> np.ndarray:
     return values_src[np.clip(idx, 0, len(values_src) - 1)]
 
 
+def _unique_steps(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) with the values logged at one step averaged (training episodes ending at
+    the same step)."""
+    if len(steps) > 1 and np.any(np.diff(steps) == 0):
+        steps, inv = np.unique(steps, return_inverse=True)
+        values = np.bincount(inv, weights=values) / np.bincount(inv)
+    return steps, values
+
+
+def normalised_auc(steps: np.ndarray, values: np.ndarray) -> float:
+    """The trapezoid area under (steps, values) divided by the steps it spans (last less first):
+    the curve's mean over that span, in the values' units. One point: its value."""
+    steps, values = _unique_steps(np.asarray(steps, dtype=np.int64), np.asarray(values, dtype=np.float64))
+    if len(steps) == 1:
+        return float(values[0])
+    dx = np.diff(steps).astype(np.float64)
+    return float(np.sum(dx * (values[1:] + values[:-1]) / 2.0) / (steps[-1] - steps[0]))
+
+
 def select_point(run: Run, select: str, energy: str, last_k: int) -> tuple[float, float, int]:
-    """(return, energy, step) of the selected policy of ``run``."""
+    """(return, energy, step) of the selected policy of ``run`` (``auc``: the normalised areas
+    under its return and energy curves, and its last step)."""
     r = _series(run, RETURN_TAGS)
     e = _series(run, ENERGY_TAGS[energy])
     if r is None or e is None:
         raise PlotError(f"{run.path}: needs {' or '.join(RETURN_TAGS)} and {' or '.join(ENERGY_TAGS[energy])} scalars")
     rtag, rs, rv = r
     etag, es, ev = e
+    if select == "auc":
+        return normalised_auc(rs, rv), normalised_auc(es, ev), int(rs[-1])
     if select == "tail":
         j = len(rv) - (len(rv) + 1) // 2 if rtag.startswith("eval/") else len(rv) // 2
         return float(rv[j:].mean()), float(_at_steps(es, ev, rs[j:]).mean()), int(rs[-1])
@@ -233,9 +260,7 @@ def curves(runs: list[Run], tags, n_points: int, smooth: int):
         if s is None:
             continue
         _, st, va = s
-        if len(st) > 1 and np.any(np.diff(st) == 0):  # several episodes ending at one step: their mean
-            st, inv = np.unique(st, return_inverse=True)
-            va = np.bincount(inv, weights=va) / np.bincount(inv)
+        st, va = _unique_steps(st, va)  # several episodes ending at one step: their mean
         if smooth > 1 and len(va) > 1:
             k = min(smooth, len(va))
             va = np.convolve(np.pad(va, (k - 1, 0), mode="edge"), np.ones(k) / k, "valid")
@@ -357,7 +382,8 @@ def pareto_axes(ax, task: str, task_runs: list[Run], points: dict, args, palette
                    edgecolors="black", linewidths=0.6, label=f"{method_label(m)} (n={len(pts)})", zorder=3)
     ax.set_xlabel(_elabel(args))
     ax.set_ylabel("return")
-    ax.set_title(f"{task}: {args.select} policies", fontsize=10)
+    ax.set_title(f"{task}: area under the curves" if args.select == "auc" else f"{task}: {args.select} policies",
+                 fontsize=10)
     ax.grid(alpha=0.3)
 
 
@@ -522,8 +548,15 @@ def write_tables(rows: list[dict], out: Path, args, written: list[Path], runs: l
     def fmt(x):
         return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}" if abs(x) < 1e4 else f"{x:.0f}"
 
-    lines = [f"Selected policy: **{args.select}**; energy: **{args.energy.replace('_', ' ')}** (Σ|τ|); "
-             "mean over seeds [95 % bootstrap CI]; Δenergy relative to the task's reference run.", "",
+    if args.select == "auc":
+        head = ("Area under the curves (**auc**): each run's return and energy "
+                f"(**{args.energy.replace('_', ' ')}**, Σ|τ|) curves, trapezoid over its evaluation steps "
+                "divided by the steps they span (the curve's mean over training); mean over seeds "
+                "[95 % bootstrap CI]; Δenergy and return relative to the task's reference run.")
+    else:
+        head = (f"Selected policy: **{args.select}**; energy: **{args.energy.replace('_', ' ')}** (Σ|τ|); "
+                "mean over seeds [95 % bootstrap CI]; Δenergy relative to the task's reference run.")
+    lines = [head, "",
              "| task | method | seeds | return | energy | Δenergy vs ref | return vs ref |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
@@ -645,8 +678,9 @@ def parse_args(argv=None):
     ap.add_argument("--seeds", default=None,
                     help="seeds to keep, e.g. 1-3 or 1,2,5 (default: all found): the same seeds for every "
                          "method, when some methods have more")
-    ap.add_argument("--select", choices=("best", "final", "tail"), default="best",
-                    help="policy of each run for the Pareto plot and the table (default: best)")
+    ap.add_argument("--select", choices=("best", "final", "tail", "auc"), default="best",
+                    help="policy of each run for the Pareto plot and the table (default: best); auc: the "
+                         "normalised areas under the return and energy curves instead")
     ap.add_argument("--energy", choices=tuple(ENERGY_TAGS), default="per_step",
                     help="energy per step (default) or per episode")
     ap.add_argument("--last-k", type=int, default=10, help="training episodes per window without eval/* (default 10)")
@@ -742,6 +776,13 @@ def main(argv=None) -> int:
         points = {}
         for r in runs:
             points[id(r)] = select_point(r, args.select, args.energy, args.last_k)
+        if args.select == "auc":  # areas over different spans are not comparable: say so
+            for task in sorted({r.task for r in runs}):
+                ends = sorted({points[id(r)][2] for r in runs if r.task == task})
+                if len(ends) > 1:
+                    print(f"plot.py: warning: {task}: the runs end at different steps ({', '.join(map(str, ends))}); "
+                          "their AUCs span different parts of training (--finished keeps finished runs only)",
+                          file=sys.stderr)
     except PlotError as e:
         print(f"plot.py: {e}", file=sys.stderr)
         return 1

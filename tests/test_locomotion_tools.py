@@ -1,0 +1,221 @@
+"""The locomotion study's tools: plot.py's area under the curves (``--select auc``) on a crafted
+runs.csv with hand-computed areas, and scripts/phase_diagnostics.py on crafted event files and on
+a tiny real sac_pegrad.py / sac_lambda.py pair."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "scripts"))
+import plot  # noqa: E402
+import phase_diagnostics  # noqa: E402
+
+PY = sys.executable
+ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+PLOT = REPO / "scripts" / "plot.py"
+PHASES = REPO / "scripts" / "phase_diagnostics.py"
+
+
+def sh(args, check=True, timeout=300):
+    p = subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=timeout, env=ENV)
+    if check and p.returncode != 0:
+        raise AssertionError(f"{args} exited {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}")
+    return p
+
+
+# ============================================================================ plot.py --select auc
+# task -> method -> seed -> [(step, return, energy per step)]; steps 0, 1000, 4000 (unequal spacing)
+CURVES = {"walker-walk": {
+    "base": {1: [(0, 0.0, 10.0), (1000, 200.0, 10.0), (4000, 400.0, 4.0)],
+             2: [(0, 100.0, 8.0), (1000, 100.0, 6.0), (4000, 300.0, 6.0)]},
+    # seed 1 ends where Base's seed 1 ends (400) but gets there late; seed 2 early
+    "pegrad": {1: [(0, 0.0, 4.0), (1000, 0.0, 4.0), (4000, 400.0, 4.0)],
+               2: [(0, 0.0, 2.0), (1000, 300.0, 6.0), (4000, 300.0, 2.0)]},
+}}
+# by hand: trapezoid / 4000 (the steps spanned)
+#   base 1:   (1000*(0+200)/2 + 3000*(200+400)/2) / 4000 = (100000 + 900000) / 4000 = 250;  energy (10000 + 21000) / 4000 = 7.75
+#   base 2:   (1000*100 + 3000*200) / 4000 = 175;                                          energy (7000 + 18000) / 4000 = 6.25
+#   pegrad 1: (0 + 3000*200) / 4000 = 150;                                                 energy 4
+#   pegrad 2: (1000*150 + 3000*300) / 4000 = 262.5;                                        energy (4000 + 12000) / 4000 = 4
+AUC = {("base", 1): (250.0, 7.75), ("base", 2): (175.0, 6.25), ("pegrad", 1): (150.0, 4.0), ("pegrad", 2): (262.5, 4.0)}
+
+
+def write_runs_csv(path: Path, curves: dict, finished: bool = True):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(plot.RUNS_CSV_FIELDS)
+        for task, methods in curves.items():
+            for method, seeds in methods.items():
+                for seed, pts in seeds.items():
+                    for step, r, e in pts:
+                        w.writerow((task, method, seed, int(finished), "eval/return", step, repr(r)))
+                    for step, r, e in pts:
+                        w.writerow((task, method, seed, int(finished), "eval/energy_per_step", step, repr(e)))
+
+
+def summary(path: Path) -> dict:
+    with open(path) as f:
+        return {(r["task"], r["method"]): r for r in csv.DictReader(f)}
+
+
+def test_normalised_auc_by_hand():
+    assert plot.normalised_auc(np.array([0, 1000, 4000]), np.array([0.0, 200.0, 400.0])) == 250.0
+    assert plot.normalised_auc(np.array([10_000, 20_000]), np.array([5.0, 5.0])) == 5.0  # a flat curve: its value
+    assert plot.normalised_auc(np.array([7]), np.array([3.0])) == 3.0  # one evaluation
+    # training episodes ending at one step are averaged first: (0: 2, 10: 4) -> 3
+    assert plot.normalised_auc(np.array([0, 0, 10]), np.array([1.0, 3.0, 4.0])) == 3.0
+    # a late learner has the smaller area at the same final value
+    late = plot.normalised_auc(np.array([0, 50, 100]), np.array([0.0, 0.0, 1.0]))
+    early = plot.normalised_auc(np.array([0, 50, 100]), np.array([0.0, 1.0, 1.0]))
+    assert (late, early) == (0.25, 0.75)
+
+
+def test_plot_select_auc_on_a_crafted_runs_csv(tmp_path):
+    src = tmp_path / "runs.csv"
+    write_runs_csv(src, CURVES)
+    out = tmp_path / "auc"
+    p = sh([PY, PLOT, src, "--select", "auc", "--no-figures", "--n-boot", "500", "--out", out, "--target", "0.7", "0.9"])
+    rows = summary(out / "summary.csv")
+    for m in ("base", "pegrad"):
+        r, e = (np.mean([AUC[(m, s)][i] for s in (1, 2)]) for i in (0, 1))
+        assert float(rows[("walker-walk", m)]["return_mean"]) == pytest.approx(r, rel=1e-12)
+        assert float(rows[("walker-walk", m)]["energy_mean"]) == pytest.approx(e, rel=1e-12)
+        assert float(rows[("walker-walk", m)]["steps_mean"]) == 4000.0
+    # base 212.5 / 7.0; pegrad 206.25 / 4.0
+    peg = rows[("walker-walk", "pegrad")]
+    assert float(peg["return_rel"]) == pytest.approx(206.25 / 212.5) and float(peg["energy_rel"]) == pytest.approx(4.0 / 7.0)
+    assert peg["reference"] == "base"
+    md = (out / "summary.md").read_text()
+    assert md.startswith("Area under the curves (**auc**)")
+    assert "| walker-walk | PEGrad | 2 | 206.2 [" in md and f"| {100 * (4.0 - 7.0) / 7.0:+.1f} % | 0.97× |" in md, md
+    assert "| PEGrad | 1 (walker-walk) |" in md  # 0.57x energy at 0.97x AUC: meets (0.7, 0.9)
+    assert md in p.stdout and "warning" not in p.stderr
+    # the same runs at the final evaluation: both methods end at (400 + 300) / 2, the area tells them apart
+    sh([PY, PLOT, src, "--select", "final", "--no-figures", "--n-boot", "500", "--out", tmp_path / "final"])
+    fin = summary(tmp_path / "final" / "summary.csv")
+    assert float(fin[("walker-walk", "pegrad")]["return_rel"]) == 1.0
+    assert (tmp_path / "final" / "summary.md").read_text().startswith("Selected policy: **final**;")
+    # the runs.csv written alongside is the input's points: the same command on it gives the same tables
+    again = tmp_path / "again"
+    sh([PY, PLOT, out / "runs.csv", "--select", "auc", "--no-figures", "--n-boot", "500", "--out", again,
+        "--target", "0.7", "0.9"])
+    for name in ("summary.csv", "summary.md", "runs.csv"):
+        assert (again / name).read_text() == (out / name).read_text(), name
+
+
+def test_plot_select_auc_warns_on_runs_of_different_lengths(tmp_path):
+    curves = {"walker-walk": {"base": dict(CURVES["walker-walk"]["base"]),
+                              "pegrad": {1: CURVES["walker-walk"]["pegrad"][1][:2]}}}  # stopped at 1000
+    src = tmp_path / "runs.csv"
+    write_runs_csv(src, curves)
+    p = sh([PY, PLOT, src, "--select", "auc", "--no-figures", "--n-boot", "200", "--out", tmp_path / "o"])
+    assert "warning: walker-walk: the runs end at different steps (1000, 4000)" in p.stderr
+    # (0 + 0) / 2 over 0..1000
+    assert float(summary(tmp_path / "o" / "summary.csv")[("walker-walk", "pegrad")]["return_mean"]) == 0.0
+
+
+def test_plot_select_auc_with_figures(tmp_path):
+    src = tmp_path / "runs.csv"
+    write_runs_csv(src, CURVES)
+    out = tmp_path / "fig"
+    sh([PY, PLOT, src, "--select", "auc", "--n-boot", "200", "--out", out])
+    for kind in ("pareto", "return", "energy"):
+        assert (out / f"{kind}_walker-walk.png").stat().st_size > 5000
+
+
+# ============================================================================ phase_diagnostics.py
+def write_events(run_dir: Path, scalars: dict):
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+
+    torch.set_num_threads(1)
+    w = SummaryWriter(str(run_dir))
+    for tag, pts in scalars.items():
+        for step, v in pts:
+            w.add_scalar(tag, v, step)
+    w.close()
+
+
+def table_rows(text: str, task: str) -> dict:
+    """{(diagnostic, method): [cells]} of the task's table."""
+    block = text.split(f"## {task}\n", 1)[1].lstrip("\n").split("\n\n", 1)[0]
+    out = {}
+    for ln in block.splitlines()[2:]:
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        out[(cells[0], cells[1])] = cells[2:]
+    return out
+
+
+def test_phase_diagnostics_on_crafted_runs(tmp_path):
+    root = tmp_path / "sw"
+    ev = lambda rets: {"eval/return": [(s, r) for s, r in zip((100, 200, 300), rets)],  # noqa: E731
+                       "eval/energy_per_step": [(100, 4.0), (200, 2.0), (300, 1.0)]}
+    write_events(root / "cheetah-run" / "pegrad" / "seed1", {
+        **ev([10.0, 20.0, 30.0]),
+        "pegrad/rescale_frac": [(50, 1.0), (100, 0.5), (150, 0.25), (250, 0.0), (300, float("nan"))],
+        "pegrad/step_dLR_energy": [(50, 0.5), (150, -0.25)], "pegrad/step_dLR_task": [(50, -2.0), (150, -1.0)],
+        "losses/alpha": [(50, 0.5), (150, 0.25), (250, 0.125)]})
+    write_events(root / "cheetah-run" / "pegrad" / "seed2", {
+        **ev([0.0, 40.0, 50.0]), "pegrad/rescale_frac": [(50, 0.0), (150, 0.75)], "losses/alpha": [(50, 0.25)]})
+    (root / "cheetah-run" / "pegrad" / "seed2" / "DONE").write_text("300\n")
+    write_events(root / "cheetah-run" / "base" / "seed1", {**ev([5.0, 15.0, 60.0]), "losses/alpha": [(150, 1.0)]})
+    out = tmp_path / "phases.md"
+    p = sh([PY, PHASES, root, "--phases", "0", "100", "300", "--out", out])
+    text = out.read_text()
+    assert text in p.stdout
+    rows = table_rows(text, "cheetah-run")
+    # phases (0, 100] and (100, 300]; seed 1's rescale_frac: (1 + 0.5)/2, (0.25 + 0)/2 (NaN left out);
+    # seed 1: 0.75, 0.125; seed 2: 0, 0.75 -> means 0.375 [0, 0.75] and 0.4375 [0.125, 0.75]
+    assert rows[("cap binds", "PEGrad")] == ["0.375 [0, 0.75]", "0.438 [0.125, 0.75]"]
+    # alpha: seed 1 0.5 and (0.25 + 0.125)/2; seed 2 only in phase 1
+    assert rows[("α", "PEGrad")] == ["0.375 [0.25, 0.5]", "0.188 (n=1 of 2)"]
+    assert rows[("α", "Base")] == ["–", "1"]
+    # the ratio per point: 0.5 / 2 = 0.25 and -0.25 / 1 = -0.25; seed 2 logs no step_* rows
+    assert rows[("dL_R ratio, E/task", "PEGrad")] == ["0.25 (n=1 of 2)", "-0.25 (n=1 of 2)"]
+    # the evaluation at 100 is in the first phase: returns (10 + 0)/2; then (20+30)/2 and (40+50)/2
+    assert rows[("return", "PEGrad")] == ["5 [0, 10]", "35 [25, 45]"]
+    assert rows[("return", "Base")] == ["5", "37.5"]
+    assert ("cap binds", "Base") not in rows and ("cos(g_R, ref)", "PEGrad") not in rows
+    # the Runs table: the last evaluation of each run, Base first
+    runs = text.split("## Runs\n", 1)[1].lstrip("\n").split("\n\n", 1)[0].splitlines()[2:]
+    assert runs == ["| cheetah-run | Base | 1 | 300 | 60 | 1 | no |",
+                    "| cheetah-run | PEGrad | 1 | 300 | 30 | 1 | no |",
+                    "| cheetah-run | PEGrad | 2 | 300 | 50 | 1 | yes |"]
+    # default phases: thirds of the longest run (300): (0, 100], (100, 200], (200, 300]
+    p = sh([PY, PHASES, root, "--methods", "base"])
+    assert "| diagnostic | method | (0, 100] | (100, 200] | (200, 300] |" in p.stdout
+    assert table_rows(p.stdout, "cheetah-run")[("return", "Base")] == ["5", "15", "60"]
+    # bad input: one line, exit 1 / 2
+    p = sh([PY, PHASES, tmp_path / "nothing"], check=False)
+    assert p.returncode == 1 and p.stderr.count("\n") == 1
+    p = sh([PY, PHASES, root, "--phases", "100", "0"], check=False)
+    assert p.returncode == 2 and "ascending" in p.stderr
+
+
+@pytest.mark.skipif(not (REPO / "sac_pegrad.py").is_file(), reason="no sac_pegrad.py")
+def test_phase_diagnostics_on_a_tiny_real_pegrad_and_base_run(tmp_path):
+    root = tmp_path / "sw" / "cartpole-balance"
+    common = ["--env", "cartpole-balance", "--arch", "mlp", "--hidden-dim", "16", "--batch-size", "32",
+              "--buffer-size", "1000", "--total-timesteps", "400", "--learning-starts", "100", "--eval-every", "200",
+              "--eval-episodes", "1", "--checkpoint-every", "0", "--log-every", "50", "--no-cuda", "--seed", "1"]
+    sh([PY, REPO / "sac_pegrad.py", *common, "--diag-every", "10", "--run-dir", root / "pegrad" / "seed1"])
+    sh([PY, REPO / "sac_lambda.py", *common, "--lam", "0", "--run-dir", root / "base" / "seed1"])
+    p = sh([PY, PHASES, tmp_path / "sw", "--phases", "0", "200", "400"])
+    rows = table_rows(p.stdout, "cartpole-balance")
+    for name in ("return", "energy/step", "α", "Q_e rel. bias", "cap binds", "cos(g_R, ref)", "‖g_E⊥‖",
+                 "E step moves L_R", "dL_R ratio, E/task"):
+        cells = rows[(name, "PEGrad")]
+        assert len(cells) == 2 and all(c != "–" for c in cells), (name, cells)
+    assert all(c != "–" for c in rows[("α", "Base")]) and ("cap binds", "Base") not in rows
+    cap = [float(c) for c in rows[("cap binds", "PEGrad")]]
+    cos = [float(c) for c in rows[("cos(g_R, ref)", "PEGrad")]]
+    assert all(0 <= x <= 1 for x in cap) and all(-1 <= x <= 1 for x in cos)
+    assert "| cartpole-balance | PEGrad | 1 | 400 |" in p.stdout and p.stdout.count("| yes |") == 2
