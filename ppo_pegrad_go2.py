@@ -155,6 +155,19 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """weight of the gradient penalty E||d logit / d x||^2 on demonstration samples"""
     disc_batch_size: int = 2048
     """policy transitions (and as many demonstration pairs) per discriminator step; one step per PPO minibatch"""
+    # ---- command curriculum (off by default: the paper's full command range from the start) ------
+    cmd_curriculum: bool = False
+    """start the training commands in --cmd-start-vx/vy/wz and widen them towards the task's full ranges (envs.go2.COMMAND_RANGES) each iteration whose velocity tracking beats --cmd-curriculum-threshold"""
+    cmd_start_vx: tuple[float, float] = (0.4, 0.6)
+    """curriculum: the forward-velocity command range at level 0 (m/s)"""
+    cmd_start_vy: tuple[float, float] = (0.0, 0.0)
+    """curriculum: the lateral-velocity command range at level 0 (m/s)"""
+    cmd_start_wz: tuple[float, float] = (0.0, 0.0)
+    """curriculum: the yaw-rate command range at level 0 (rad/s)"""
+    cmd_curriculum_threshold: float = 0.8
+    """curriculum: widen when the rollout's mean tracking term exp(-|v_cmd - v|^2 / 0.25) over its steps with a moving command exceeds this"""
+    cmd_curriculum_step: float = 0.05
+    """curriculum: level increment per iteration that beats the threshold (level 0: the start ranges, 1: the full ranges)"""
 
 
 
@@ -259,6 +272,26 @@ def chain_project(grads: torch.Tensor, eps: float = 1e-12, rel_tol: float = 1e-5
     diag = {"norms": norms, "cos_to_top": (grads @ g0) / (norms * n0).clamp_min(eps * eps),
             "perp_norms": torch.stack(perp_norms), "rescaled": torch.stack(rescaled)}
     return update, torch.stack(perps), diag
+
+
+def command_ranges_at(level: float, start: dict, full: dict) -> dict:
+    """Command curriculum: each bound moves linearly from ``start`` (level 0) to ``full`` (level 1);
+    ``level`` is clipped to [0, 1]. start, full: {"vx": (lo, hi), "vy": ..., "wz": ...}."""
+    a = min(max(float(level), 0.0), 1.0)
+    return {k: tuple(float((1.0 - a) * s0 + a * f0) for s0, f0 in zip(start[k], full[k])) for k in full}
+
+
+def next_cmd_level(level: float, tracking: float, threshold: float, step: float) -> float:
+    """Command curriculum: ``level + step`` (at most 1) when ``tracking`` (the mean velocity-tracking
+    term of the rollout's moving-command steps) exceeds ``threshold``, else ``level``; a rollout
+    without moving commands (tracking NaN) leaves it."""
+    return min(1.0, level + step) if math.isfinite(tracking) and tracking > threshold else level
+
+
+def curriculum_ranges(args: "Args", level: float) -> dict:
+    from envs.go2 import COMMAND_RANGES
+    start = {"vx": args.cmd_start_vx, "vy": args.cmd_start_vy, "wz": args.cmd_start_wz}
+    return command_ranges_at(level, start, COMMAND_RANGES)
 
 
 # ---------- Networks
@@ -409,6 +442,16 @@ def validate(args: Args) -> None:
     if (args.num_envs * args.num_steps) % args.num_minibatches:
         run_harness.fail(f"--num-envs x --num-steps ({args.num_envs * args.num_steps}) must be divisible by "
                          f"--num-minibatches ({args.num_minibatches})")
+    if args.cmd_curriculum:
+        if args.env_backend == "warp":
+            run_harness.fail("--cmd-curriculum needs a C backend (--env-backend rollout or loop); the warp backend samples the full ranges")
+        if not (0 <= args.cmd_curriculum_threshold <= 1 and 0 < args.cmd_curriculum_step <= 1):
+            run_harness.fail(f"--cmd-curriculum-threshold must be in [0, 1] and --cmd-curriculum-step in (0, 1], got "
+                             f"{args.cmd_curriculum_threshold} and {args.cmd_curriculum_step}")
+        for k in ("vx", "vy", "wz"):
+            lo, hi = getattr(args, f"cmd_start_{k}")
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                run_harness.fail(f"--cmd-start-{k} must be two finite numbers LO HI with LO <= HI, got {lo} {hi}")
     if not 0 < args.style_eps < 1:
         run_harness.fail(f"--style-eps must be in (0, 1), got {args.style_eps}")
     if min(args.actor_hidden + args.critic_hidden + args.disc_hidden + (1,)) < 1 or \
@@ -416,7 +459,7 @@ def validate(args: Args) -> None:
         run_harness.fail("--actor-hidden, --critic-hidden and --disc-hidden need at least one positive size")
 
 
-def parse_args(argv=None) -> Args:
+def parse_args(argv=None) -> run_harness.Cli:
     """tyro (run_harness.parse_cli): one-line errors; with --resume the stored Args are the defaults."""
     return run_harness.parse_cli(Args, argv, validate)
 
@@ -508,6 +551,8 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
     def dev(x, dtype=torch.float32):
         return torch.as_tensor(x, dtype=dtype, device=dev_)
     ended, unstable = [], torch.zeros((), dtype=torch.int64, device=dev_)
+    terms, track = {}, torch.zeros(2, dtype=torch.float64, device=dev_)  # tracking: (sum, count) over moving commands
+    w_track = float(venv.reward_weights["lin_vel_xy"]) * float(venv.reward_dt_scale)
     for t in range(args.num_steps):
         raw = dev(obs)
         L.obs_rms.update(raw)
@@ -517,7 +562,13 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
             a = d.sample()
             buf.logp[t], buf.val[t] = d.log_prob(a).sum(-1), L.critics(o)
         buf.obs[t], buf.act[t] = o, a
+        cmd = dev(venv.commands, torch.float64).clone()  # the command this step tracks (before any resample)
         obs, rew, term, trunc, info = venv.step(a if on_device else a.cpu().numpy())
+        for k, v in info["reward_terms"].items():  # weighted, x dt (as the env reports them)
+            terms[k] = terms.get(k, 0.0) + dev(v, torch.float64).sum()
+        moving = torch.hypot(cmd[:, 0], cmd[:, 1]) > 0.1
+        trk = dev(info["reward_terms"]["lin_vel_xy"], torch.float64) / w_track  # exp(-|v_cmd - v|^2 / 0.25)
+        track += torch.stack([torch.where(moving, trk, 0.0).sum(), moving.sum().double()])
         buf.amp_s[t] = amp_prev
         buf.amp_s2[t] = dev(info["amp_obs"])
         amp_prev = dev(venv.amp_obs())
@@ -538,6 +589,10 @@ def collect_rollout(venv, L: Learner, args: Args, buf: Rollout, obs, amp_prev, g
     ep = torch.cat(ended)  # one host copy per rollout
     ep = ep[ep[:, 0] > 0].cpu().numpy()
     episodes = {"r": list(ep[:, 1]), "l": list(ep[:, 2]), "e": list(ep[:, 3]), "physics_resets": int(unstable.item())}
+    n_steps = args.num_steps * args.num_envs
+    episodes["terms"] = {k: float(v) / n_steps for k, v in terms.items()}  # mean per env step
+    tr = track.cpu().numpy()
+    episodes["tracking"] = float(tr[0] / tr[1]) if tr[1] > 0 else float("nan")
     if episodes["r"]:
         progress.update(global_step, **{"return": float(np.mean(episodes["r"])),
                                         "energy": float(np.sum(episodes["e"]) / max(np.sum(episodes["l"]), 1))})
@@ -649,6 +704,10 @@ def log_iteration(writer, step: int, update_logs: dict, buf: Rollout, style, L: 
                    ("charts/energy_per_step", buf.energy.mean().item()), ("charts/rollout_seconds", times["rollout"]),
                    ("charts/update_seconds", times["update"]), ("charts/SPS", sps)):
         writer.add_scalar(tag, v, step)
+    for k, v in episodes.get("terms", {}).items():
+        writer.add_scalar(f"charts/reward_terms/{k}", v, step)
+    if math.isfinite(episodes.get("tracking", float("nan"))):
+        writer.add_scalar("charts/cmd_tracking", episodes["tracking"], step)
     if episodes["r"]:
         for tag, v in (("episodic_return", np.mean(episodes["r"])), ("episodic_length", np.mean(episodes["l"])),
                        ("episodic_energy", np.mean(episodes["e"])),
@@ -656,10 +715,10 @@ def log_iteration(writer, step: int, update_logs: dict, buf: Rollout, style, L: 
             writer.add_scalar(f"charts/{tag}", float(v), step)
     return (f"step {step} SPS {sps} (rollout {times['rollout']:.1f}s update {times['update']:.1f}s) task_r/step "
             f"{buf.task.mean().item():.4f} style/step {style.mean().item():.4f} energy/step {buf.energy.mean().item():.2f} "
-            f"disc_acc {acc:.2f}" + (f" ep_return {np.mean(episodes['r']):.2f} ep_len {np.mean(episodes['l']):.0f}" if episodes["r"] else ""))
+            f"disc_acc {acc:.2f} track {episodes.get('tracking', float('nan')):.2f}" + (f" ep_return {np.mean(episodes['r']):.2f} ep_len {np.mean(episodes['l']):.0f}" if episodes["r"] else ""))
 
 
-def main(args: Args) -> str:
+def main(args: Args | run_harness.Cli) -> str:
     import envs
     from envs.go2 import load_demos, make_vec_env
 
@@ -681,13 +740,17 @@ def main(args: Args) -> str:
     batch_size = args.num_envs * args.num_steps
     minibatch_size, num_iterations = batch_size // args.num_minibatches, args.total_timesteps // batch_size
     s = {"global_step": 0, "iteration": 0, "last_eval_step": 0, "best_return": -float("inf"),
-         "totals": {"skipped_updates": 0, "physics_resets": 0}}
+         "totals": {"skipped_updates": 0, "physics_resets": 0}, "cmd_level": 0.0}
+    if args.cmd_curriculum:  # the first commands already come from the curriculum's start ranges
+        venv.set_command_ranges(curriculum_ranges(args, 0.0))
     next_obs, _ = venv.reset()
     amp_prev = torch.as_tensor(venv.amp_obs(), dtype=torch.float32, device=device)
     if ckpt is not None:
         L.load_state_dict(ckpt)
         s = {k: ckpt.get(k, v) for k, v in s.items()}
         venv, next_obs, amp_prev = envs.restore_env(venv, ckpt["env_state"]), ckpt["next_obs"], ckpt["amp_prev"]
+        if args.cmd_curriculum:
+            venv.set_command_ranges(curriculum_ranges(args, s["cmd_level"]))
         amp_prev = torch.as_tensor(amp_prev, dtype=torch.float32, device=device)
         run_harness.set_rng_state(ckpt["rng"] if "py_rng" not in ckpt else run_harness.legacy_rng_state(  # older
             ckpt, "py_rng", "np_rng", "torch_rng", "cuda_rng", demo="demo_rng", shuffle="shuffle_rng"), device,
@@ -714,6 +777,13 @@ def main(args: Args) -> str:
         progress.write(format_protocols(m, step))
         for k in ("return", "energy", "energy_per_step", "length", *(k for k in m if "/" in k)):
             writer.add_scalar(f"eval/{k}", m[k], step)
+        # the evaluated policy alone (~1 MB; scripts/evaluate.py and export_policy.py read it), with
+        # its protocol numbers, so a later look can pick the first / best walking step without retraining
+        run_harness.save_atomic({"script": SCRIPT, "args": asdict(args), "global_step": step, "env_id": ENV_ID,
+                                 "env_options": env_options(args), "obs_dim": obs_dim, "act_dim": act_dim,
+                                 "objectives": objs, "actor": L.actor.state_dict(), "obs_rms": L.obs_rms.state_dict(),
+                                 "eval": m, "wall_time": time.time()},
+                                os.path.join(args.run_dir, "checkpoints", f"policy_{step}.pt"))
         if m["return"] > s["best_return"]:
             s["best_return"] = m["return"]
             checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"), *carry)
@@ -756,6 +826,12 @@ def main(args: Args) -> str:
         times.update(rollout=t1 - t0, update=time.time() - t1, steps=times["steps"] + batch_size,
                      train=times["train"] + time.time() - t0)
         line = log_iteration(writer, s["global_step"], update_logs, buf, style, L, episodes, s["totals"], times)
+        if args.cmd_curriculum:  # widen the commands after an iteration that tracked them well
+            s["cmd_level"] = next_cmd_level(s["cmd_level"], episodes["tracking"], args.cmd_curriculum_threshold,
+                                            args.cmd_curriculum_step)
+            venv.set_command_ranges(curriculum_ranges(args, s["cmd_level"]))
+            writer.add_scalar("charts/cmd_level", s["cmd_level"], s["global_step"])
+            line += f" cmd_level {s['cmd_level']:.2f}"
         progress.write(f"iter {s['iteration']}/{num_iterations} {line}")
         if args.eval_every > 0 and s["global_step"] - s["last_eval_step"] >= args.eval_every:
             s["last_eval_step"] = s["global_step"]

@@ -40,8 +40,6 @@ MAY_CHANGE_ON_RESUME = (
 )
 _NEVER_STORED = ("resume", "run_dir")
 
-_CLI_GIVEN: dict[int, set] = {}     # id(args) -> fields given on the command line with --resume
-_LOADED: dict[str, dict] = {}       # checkpoint read by parse_cli, handed on to resume_args
 
 
 @dataclasses.dataclass
@@ -100,25 +98,39 @@ def checkpoint_path(path: str) -> str:
 def load_checkpoint(path: str, script: str | None = None) -> dict:
     """Read a checkpoint (run dir or file); one-line errors; ``script`` checks it is a full one."""
     path = checkpoint_path(path)
-    if path in _LOADED:
-        ckpt = _LOADED.pop(path)
-    else:
-        if not os.path.isfile(path):
-            fail(f"no checkpoint at {path}")
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as e:  # corrupt or truncated file
-            first = str(e).splitlines()[0] if str(e) else ""
-            fail(f"cannot read checkpoint {path}: {type(e).__name__}: {first}")
-    # "actor_optimizer"/"actor_opt": full checkpoints written before this module existed (still resumable)
-    full = isinstance(ckpt, dict) and (ckpt.get("resumable") or "actor_optimizer" in ckpt or "actor_opt" in ckpt)
-    if script is not None and (not full or ckpt.get("script") != script):
-        fail(f"{path} is not a full {script} checkpoint (use checkpoints/last.pt of a {script} run)")
+    if not os.path.isfile(path):
+        fail(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # corrupt or truncated file
+        first = str(e).splitlines()[0] if str(e) else ""
+        fail(f"cannot read checkpoint {path}: {type(e).__name__}: {first}")
+    if script is not None:
+        check_full(ckpt, path, script)
     return ckpt
 
 
-def parse_cli(args_cls, argv=None, validate=None):
-    """tyro on ``args_cls``, its boxed parse errors folded into one line.
+def check_full(ckpt, path: str, script: str) -> None:
+    """One-line error unless ``ckpt`` is a full (resumable) checkpoint of ``script``."""
+    # "actor_optimizer"/"actor_opt": full checkpoints written before this module existed (still resumable)
+    full = isinstance(ckpt, dict) and (ckpt.get("resumable") or "actor_optimizer" in ckpt or "actor_opt" in ckpt)
+    if not full or ckpt.get("script") != script:
+        fail(f"{checkpoint_path(path)} is not a full {script} checkpoint (use checkpoints/last.pt of a {script} run)")
+
+
+@dataclasses.dataclass
+class Cli:
+    """What :func:`parse_cli` returns: the arguments, and with ``--resume`` the checkpoint it read
+    and the fields the command line gave (:func:`resume_args` lets only those differ from the
+    stored arguments). A script's ``main`` takes this or its ``Args`` built in code."""
+
+    args: object
+    ckpt: dict | None = None
+    given: set | None = None
+
+
+def parse_cli(args_cls, argv=None, validate=None) -> Cli:
+    """tyro on ``args_cls``, its boxed parse errors folded into one line; returns a :class:`Cli`.
 
     With ``--resume`` the stored arguments are the defaults, so the command line only names what
     changes; :func:`resume_args` then applies the resume rule. ``validate(args)`` runs last.
@@ -126,14 +138,13 @@ def parse_cli(args_cls, argv=None, validate=None):
     import tyro
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    default, stored = None, None
+    default, stored, ckpt = None, None, None
     if "--resume" in argv[:-1] or any(a.startswith("--resume=") for a in argv):
         i = next(i for i, a in enumerate(argv) if a == "--resume" or a.startswith("--resume="))
         where = argv[i + 1] if argv[i] == "--resume" else argv[i].split("=", 1)[1]
         ckpt = load_checkpoint(where)
         if not isinstance(ckpt, dict) or not isinstance(ckpt.get("args"), dict):
             fail(f"{checkpoint_path(where)} holds no stored arguments")
-        _LOADED[checkpoint_path(where)] = ckpt
         stored = _stored_args(args_cls, ckpt["args"])
         default = args_cls(**{**stored, "resume": where})
     err = io.StringIO()
@@ -145,11 +156,10 @@ def parse_cli(args_cls, argv=None, validate=None):
             sys.stdout.write(err.getvalue())
             raise
         fail(_one_line(err.getvalue()))
-    if stored is not None:
-        _CLI_GIVEN[id(args)] = {k for k, v in stored.items() if getattr(args, k) != v}
+    given = None if stored is None else {k for k, v in stored.items() if getattr(args, k) != v}
     if validate is not None:
         validate(args)
-    return args
+    return Cli(args, ckpt, given)
 
 
 def renamed_args(args_cls, stored: dict) -> dict:
@@ -183,18 +193,25 @@ def check_ranges(args, *, at_least_1=(), positive=(), non_negative=(), unit_inte
 
 # ----------------------------------------------------------------------------- resume
 def resume_args(args, script: str):
-    """The resume rule. Returns ``(args, checkpoint)``; ``(args, None)`` for a fresh run.
+    """The resume rule. ``args``: the script's Args (built in code) or :func:`parse_cli`'s
+    :class:`Cli`. Returns ``(args, checkpoint)``; ``(args, None)`` for a fresh run.
 
     The resumed run keeps its stored arguments and its stored budget. A flag of
     :data:`MAY_CHANGE_ON_RESUME` takes the new value where it was given (on the command line, or
     set to a non-default value in code); changing any other flag is a one-line error.
     """
+    cli = args if isinstance(args, Cli) else Cli(args)
+    args = cli.args
     if not args.resume:
         return args, None
     cls = type(args)
-    ckpt = load_checkpoint(args.resume, script)
+    if cli.ckpt is not None:  # read by parse_cli
+        ckpt = cli.ckpt
+        check_full(ckpt, args.resume, script)
+    else:
+        ckpt = load_checkpoint(args.resume, script)
     stored = _stored_args(cls, ckpt["args"])
-    given = _CLI_GIVEN.pop(id(args), None)
+    given = cli.given
     if given is None:  # built in code: a field counts as given where it differs from the default
         defaults = cls()
         given = {f.name for f in dataclasses.fields(cls) if f.name not in _NEVER_STORED

@@ -1,17 +1,17 @@
 """What the three SAC scripts share that is not their algorithm (CleanRL keeps the like in
 ``cleanrl_utils`` and in Gymnasium's wrappers): the running observation normaliser (on the
-device), the replay buffer (one device tensor, a device-side size), the staging of each env
-step's host <-> device traffic, the checkpoint -> policy loader, the deterministic evaluation
-(episodes in lockstep; with the energy critic's bias against the Monte-Carlo energy), what Adam
-does with a gradient (its next step, its diagonal preconditioner, the metric of ``--projection
-adam``, and the branch-free masked step the scripts take), how the update steps run (eager,
-``--compile``, ``--cudagraphs``: :func:`make_steps`), and the log-interval scalars. The
-networks, the projection, the update steps and the loop stay in each script.
+device), the replay buffer (one device tensor, a device-side size, a static sampled batch), the
+checkpoint -> policy loader, the deterministic evaluation (episodes in lockstep; with the energy
+critic's bias against the Monte-Carlo energy), the CUDA-graph wrapper of ``--cudagraphs``, the
+log-interval scalars, the flag checks, and the checkpoint contents (what ``last.pt`` holds, the
+evaluation and checkpoint schedule, the restore). The networks, the learner state, the updates,
+the projection and the loop are each script's own; the Adam step they share is in sac_optim.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import torch
@@ -82,16 +82,17 @@ class ReplayBuffer:
     """Uniform replay of raw observations (normalised at update time with current statistics).
 
     One ``(capacity, 2 obs + act + 3)`` tensor on the device, a row per transition ``[obs,
-    next_obs, act, rew, energy, term]``: :meth:`add` writes a row with one copy (from the
-    :class:`Stager`'s device buffer), :meth:`sample` gathers rows with one index. The size the
-    sampler reads is a 0-d device tensor, so sampling has fixed shapes and no Python int that
-    changes (a captured step samples from the buffer as it fills). The checkpoint format is the
-    scripts' old per-key one, so old checkpoints still load.
+    next_obs, act, rew, energy, term]``. :meth:`add` fills one host row and sends it with one
+    copy (pinned and asynchronous on CUDA; on a CPU the row is written in place).
+    :meth:`sample` gathers rows with one index into a static batch (the same tensors every
+    call, :attr:`batch`), from a size held as a 0-d device tensor: sampling has fixed shapes
+    and no Python int that changes, so a captured update can read the batch as the buffer
+    fills. The checkpoint format is per key, as the scripts always wrote it.
     """
 
     KEYS = ("obs", "next_obs", "act", "rew", "energy", "term")
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device, batch_size: int = 1):
         self.capacity, self.device, self.pos, self.size = capacity, torch.device(device), 0, 0
         widths = (obs_dim, obs_dim, act_dim, 1, 1, 1)
         starts = np.cumsum((0,) + widths[:-1]).tolist()
@@ -99,45 +100,53 @@ class ReplayBuffer:
         self.width = sum(widths)
         self.data = torch.empty(capacity, self.width, dtype=torch.float32, device=device)  # touched as it fills (CPU)
         self.size_t = torch.zeros((), dtype=torch.float64, device=device)
-        self._batch = None
+        cuda = self.device.type == "cuda"
+        self._host = torch.zeros(self.width, pin_memory=cuda)  # the staging row (CPU: unused)
+        self._sent = torch.cuda.Event() if cuda else None
+        self._rows = self.data.numpy() if not cuda and self.device.type == "cpu" else None
+        self._batch = torch.zeros(batch_size, self.width, device=device)
+        self.batch = self._views(self._batch)
 
-    def column(self, k: str) -> torch.Tensor:  # also as rb.obs, rb.energy, ... (the old attributes)
+    def column(self, k: str) -> torch.Tensor:
         col = self.data[:, self.slices[k]]
         return col if k in ("obs", "next_obs", "act") else col[:, 0]
 
-    def add_row(self, row: torch.Tensor) -> None:
-        """``row`` (width,), on the device: ``[obs, next_obs, act, rew, energy, term]``."""
-        self.data[self.pos].copy_(row, non_blocking=True)
+    def add(self, obs, next_obs, act, rew, energy, term) -> None:
+        """One transition, written as one row (one host -> device copy on CUDA)."""
+        if self._rows is not None:
+            row = self._rows[self.pos]
+        else:
+            if self._sent is not None:
+                self._sent.synchronize()  # the previous row has left the staging buffer
+            row = self._host.numpy()
+        s = self.slices
+        row[s["obs"]], row[s["next_obs"]], row[s["act"]] = obs, next_obs, act
+        row[s["rew"].start], row[s["energy"].start], row[s["term"].start] = rew, energy, term
+        if self._rows is None:
+            self.data[self.pos].copy_(self._host, non_blocking=True)
+            if self._sent is not None:
+                self._sent.record()
         self.pos = (self.pos + 1) % self.capacity
         if self.size < self.capacity:
             self.size += 1
             self.size_t.add_(1.0)  # a kernel, not a host -> device copy
 
-    def add(self, obs, next_obs, act, rew, energy, term) -> None:
-        row = torch.cat([torch.as_tensor(np.asarray(v, np.float32)).reshape(-1)
-                         for v in (obs, next_obs, act, rew, energy, term)])
-        self.add_row(row.to(self.device))
-
-    def reserve(self, n: int) -> None:
-        """Make the static batch :meth:`sample` fills (before a step is compiled or captured)."""
-        if self._batch is None or self._batch.shape[0] != n:
-            self._batch = torch.zeros(n, self.width, device=self.device)
-
     def sample(self, n: int) -> dict:
         """``n`` uniform rows of the filled part (float64 uniforms: no bias at a million rows),
-        copied into the static batch (same tensors every call); returns :meth:`batch`."""
+        copied into the static batch; returns :attr:`batch` (the same views every call)."""
+        if self._batch.shape[0] != n:
+            self._batch = torch.zeros(n, self.width, device=self.device)
+            self.batch = self._views(self._batch)
         idx = (torch.rand(n, dtype=torch.float64, device=self.device) * self.size_t).long()
-        self.reserve(n)
         self._batch.copy_(self.data[idx.clamp_(max=self.capacity - 1)])
-        return self.batch()
+        return self.batch
 
-    def batch(self) -> dict:
-        """The last sampled batch, as views ``obs``, ``next_obs``, ``act`` (B, dim) and ``rew``, ``energy``, ``term`` (B,)."""
-        rows = self._batch
+    def _views(self, rows: torch.Tensor) -> dict:
+        """``obs``, ``next_obs``, ``act`` (B, dim) and ``rew``, ``energy``, ``term`` (B,) of ``rows``."""
         return {k: rows[:, sl] if k in ("obs", "next_obs", "act") else rows[:, sl.start] for k, sl in self.slices.items()}
 
     def state_dict(self):
-        return {"pos": self.pos, "size": self.size, **{k: getattr(self, k)[:self.size].cpu().clone() for k in self.KEYS}}
+        return {"pos": self.pos, "size": self.size, **{k: self.column(k)[:self.size].cpu().clone() for k in self.KEYS}}
 
     def load_state_dict(self, d):
         for k in self.KEYS:
@@ -147,89 +156,17 @@ class ReplayBuffer:
         self.size_t.fill_(float(self.size))
 
 
-for _k in ReplayBuffer.KEYS:
-    setattr(ReplayBuffer, _k, property(lambda self, k=_k: self.column(k)))
-
-
-class Stager:
-    """The loop's host <-> device traffic: ONE pinned staging buffer per env step for the
-    transition (plus the observation to act on next) and one copy back for the action.
-
-    ``put(obs, next_obs, act, rew, energy, term, obs_next_step)`` fills the host buffer and
-    sends it with one (asynchronous, on CUDA) copy; :attr:`row` is then the replay row on the
-    device and :attr:`obs` the observation to act on. On a CPU the host buffer is the device
-    buffer (no copy at all). Before the host buffer is refilled, the previous copy is waited
-    for (an event, not a device-wide sync).
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, device):
-        self.device, cuda = torch.device(device), torch.device(device).type == "cuda"
-        self.width = 2 * obs_dim + act_dim + 3
-        self.host = torch.zeros(self.width + obs_dim, pin_memory=cuda)
-        self.np = self.host.numpy()
-        self.dev = torch.empty_like(self.host, device=self.device) if cuda else self.host
-        self.act_host = torch.zeros(act_dim, pin_memory=cuda)
-        self.event = torch.cuda.Event() if cuda else None
-        self.obs_dim, self.act_dim = obs_dim, act_dim
-
-    def _send(self) -> None:
-        if self.event is not None:
-            self.dev.copy_(self.host, non_blocking=True)
-            self.event.record()
-
-    def _wait(self) -> None:
-        if self.event is not None:
-            self.event.synchronize()
-
-    def put_obs(self, obs) -> None:
-        """Only the observation to act on (the first one, after a reset or a resume)."""
-        self._wait()
-        self.np[self.width:] = obs
-        self._send()
-
-    def put(self, obs, next_obs, act, rew, energy, term, obs_next_step) -> None:
-        self._wait()
-        o, a, n = self.obs_dim, self.act_dim, self.np
-        n[:o], n[o:2 * o], n[2 * o:2 * o + a] = obs, next_obs, act
-        n[2 * o + a:self.width] = (rew, energy, term)
-        n[self.width:] = obs_next_step
-        self._send()
-
-    @property
-    def row(self) -> torch.Tensor:
-        return self.dev[:self.width]
-
-    @property
-    def obs(self) -> torch.Tensor:
-        return self.dev[self.width:]
-
-    def action(self, a: torch.Tensor) -> np.ndarray:
-        """The one copy back per step (device -> pinned host); a numpy view of the host buffer."""
-        self.act_host.copy_(a.reshape(-1))
-        return self.act_host.numpy().copy()
-
-
 def normalize(x: torch.Tensor, stats):
     return x if stats is None else (x - stats[0]) * stats[1]
 
 
-def env_step(env, action: np.ndarray, obs, stager: Stager, rb: ReplayBuffer, writer, progress, s: dict,
-             global_step: int):
-    """One env step of the loop: step, log a finished episode, reset, stage the transition (one
-    host -> device copy), add it to the buffer. Returns the observation to act on next (numpy;
-    :attr:`Stager.obs` holds it on the device)."""
-    next_obs, reward, terminated, truncated, info = env.step(action)
-    s["physics_resets"] += int(bool(info.get("physics_unstable", False)))
-    if "episode" in info:
-        ep = info["episode"]
-        for tag, key in (("episodic_return", "r"), ("episodic_length", "l"), ("episodic_energy", "e"),
-                         ("episodic_energy_per_step", "e_mean")):
-            writer.add_scalar(f"charts/{tag}", ep[key], global_step)
-        progress.latest.update({"return": ep["r"], "energy": ep["e_mean"]})
-    new_obs = env.reset()[0] if terminated or truncated else next_obs
-    stager.put(obs, next_obs, action, reward, info["energy"], float(terminated), new_obs)
-    rb.add_row(stager.row)
-    return new_obs
+def log_episode(writer, progress, info: dict, step: int) -> None:
+    """A finished episode's return, length and energy (``info["episode"]``) to TensorBoard and the progress line."""
+    ep = info["episode"]
+    for tag, key in (("episodic_return", "r"), ("episodic_length", "l"), ("episodic_energy", "e"),
+                     ("episodic_energy_per_step", "e_mean")):
+        writer.add_scalar(f"charts/{tag}", ep[key], step)
+    progress.latest.update({"return": ep["r"], "energy": ep["e_mean"]})
 
 
 def load_policy(ckpt: dict, args_cls, actor_cls, device="cpu"):
@@ -310,191 +247,6 @@ def evaluate(actor, stats, args, device, make_env, qf=None, energy_scale=None) -
     return out
 
 
-def adam_moments(opt: torch.optim.Adam, params):
-    """Flat ``exp_avg``, ``exp_avg_sq`` and the step count of a single-group Adam (zeros before its first step)."""
-    st = [opt.state.get(p, {}) for p in params]
-    m = torch.cat([s["exp_avg"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
-    v = torch.cat([s["exp_avg_sq"].reshape(-1) if s else torch.zeros_like(p).reshape(-1) for s, p in zip(st, params)])
-    step = st[0]["step"].to(torch.float64) if st[0] else torch.zeros((), dtype=torch.float64, device=m.device)
-    return m, v, step  # float64 step: beta ** t in float32 would be off by ~1e-7, visible in 1 - beta2 ** t
-
-
-def adam_step(opt: torch.optim.Adam, params, grad: torch.Tensor, v_grad: torch.Tensor | None = None) -> torch.Tensor:
-    """The flat parameter change Adam's next ``step()`` would apply for ``grad`` (nothing is applied);
-    ``v_grad``: the gradient whose square enters the second moment (default ``grad``; see :func:`adam_apply`)."""
-    g = opt.param_groups[0]
-    (beta1, beta2), eps, lr = g["betas"], g["eps"], g["lr"]
-    m, v, step = adam_moments(opt, params)
-    t = step + 1
-    vg = grad if v_grad is None else v_grad
-    m = beta1 * m + (1 - beta1) * grad
-    v = beta2 * v + (1 - beta2) * vg * vg
-    return -lr * (m / (1 - beta1 ** t)) / ((v / (1 - beta2 ** t)).sqrt() + eps)
-
-
-def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, v_grad: torch.Tensor | None = None,
-                     eps: float = 1e-30) -> dict:
-    """What the optimiser actually does with ``update``: first-order effects of its applied step.
-
-    The energy part of the step is ``d_E = step(update) - step(g_R)`` from the same Adam state
-    (momentum common to both cancels). ``dLR_energy = g_R . d_E`` and ``dLE_energy = g_E . d_E``
-    are the first-order changes of L_R and L_E it causes; ``dLR_task = g_R . step(g_R)`` is the
-    task step's own (negative) change of L_R, the scale to read them against. The shares:
-    ``energy_raises_LE`` (``dLE_energy > 0``: the energy step does not descend L_E) and
-    ``energy_moves_LR`` (``|dLR_energy| > 0.1 |dLR_task|``). Gradient parts (from
-    ``actor_gradients(parts=...)``): ``norm_ge_entropy`` = ||alpha grad log pi||,
-    ``norm_ge_critic`` = ||c grad Q_e||, ``cos_ge_parts`` their cosine. ``v_grad``: what the
-    optimiser's second moment is updated with (``--second-moment task``: g_R; default ``update``).
-    """
-    d = lambda x, y: (x.double() @ y.double())  # noqa: E731
-    d_task = adam_step(opt, params, g_r)
-    d_e = adam_step(opt, params, update, v_grad) - d_task
-    dlr_e, dle_e, dlr_t = d(g_r, d_e), d(g_e, d_e), d(g_r, d_task)
-    h, c = parts["entropy"], parts["energy_critic"]
-    nh, nc = d(h, h).sqrt(), d(c, c).sqrt()
-    out = {
-        "step_dLR_task": dlr_t, "step_dLR_energy": dlr_e, "step_dLE_energy": dle_e,
-        "step_cos_gr_denergy": dlr_e / (d(g_r, g_r).sqrt() * d(d_e, d_e).sqrt()).clamp_min(eps),
-        "step_energy_raises_LE": (dle_e > 0).double(),
-        "step_energy_moves_LR": (dlr_e.abs() > 0.1 * dlr_t.abs()).double(),
-        "norm_ge_entropy": nh, "norm_ge_critic": nc, "cos_ge_parts": d(h, c) / (nh * nc).clamp_min(eps),
-    }
-    return {k: v.float() for k, v in out.items()}
-
-
-def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tensor:
-    """Diagonal ``P = 1 / (sqrt(v_hat) + eps)`` of Adam's next step, with ``v`` as a step on g_R alone leaves it.
-
-    Adam applies ``-lr m_hat / (sqrt(v_hat) + eps)``: the new gradient's own share of the step
-    is ``-lr (1 - beta1) / (1 - beta1^t) * P g``. Taking ``v`` after g_R (not after the final
-    update, which depends on P) leaves only the ``(1 - beta2)`` share of ``g_E_perp`` in ``v``
-    out of the metric, a second-order effect once ``v`` has history.
-    """
-    g = opt.param_groups[0]
-    beta2, eps = g["betas"][1], g["eps"]
-    _, v, step = adam_moments(opt, params)
-    v_hat = (beta2 * v + (1 - beta2) * g_r * g_r) / (1 - beta2 ** (step + 1))
-    return 1.0 / (v_hat.sqrt() + eps)
-
-
-def adam_init(opt: torch.optim.Adam) -> None:
-    """Adam's state made up front (zeros, step 0, all on the parameters' device), as its first
-    ``step()`` would make it: :func:`adam_apply` then only updates tensors in place (what a
-    captured step needs), and a state loaded from a checkpoint (step on the CPU) moves over."""
-    for g in opt.param_groups:
-        for p in g["params"]:
-            st = opt.state[p]
-            if not st:
-                st.update(step=torch.zeros((), device=p.device), exp_avg=torch.zeros_like(p),
-                          exp_avg_sq=torch.zeros_like(p))
-            else:
-                st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
-
-
-def all_finite(tensors, loss=None) -> torch.Tensor:
-    """0-d bool: every tensor (and ``loss``) finite. No host sync."""
-    ok = torch.isfinite(torch.stack(torch._foreach_norm(list(tensors))).sum())
-    return ok if loss is None else ok & torch.isfinite(loss).all()
-
-
-@torch.no_grad()
-def adam_apply(opt: torch.optim.Adam, params, grads, ok: torch.Tensor, v_grads=None) -> None:
-    """``opt``'s Adam step (single group, no weight decay / amsgrad) for ``grads``, taken only
-    where ``ok`` (0-d bool): otherwise weights, moments and step count stay bit for bit (what
-    :func:`run_harness.step_if_finite` does, without its host sync: a NaN/inf loss or gradient
-    skips the step). Branch-free foreach ops on the state :func:`adam_init` made, so it traces
-    with ``torch.compile(fullgraph=True)`` and can be captured; the state is ``opt``'s own, so
-    its ``state_dict`` and :func:`adam_step` see every step. The arithmetic is Adam's
-    (``m = b1 m + (1 - b1) g``, ``v = b2 v + (1 - b2) g^2``, ``p -= lr m_hat / (sqrt(v_hat) +
-    eps)``), rounded in a different order than ``torch.optim.Adam`` (last-bit differences).
-    ``v_grads`` (default ``grads``): the gradients whose squares update ``v``, i.e. set the
-    per-coordinate step size (sac_pegrad's ``--second-moment task`` passes g_R alone)."""
-    g = opt.param_groups[0]
-    (b1, b2), eps, lr = g["betas"], g["eps"], g["lr"]
-    st = [opt.state[p] for p in params]
-    m, v, steps = [s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st]
-    okf = ok.to(m[0].dtype)
-    grads = [torch.where(ok, x, 0.0) for x in grads]  # zero where skipped: then (1 - b) g = 0 exactly
-    v_grads = grads if v_grads is None else [torch.where(ok, x, 0.0) for x in v_grads]
-    torch._foreach_add_(steps, okf)
-    t = steps[0].to(torch.float64).clamp_min(1.0)  # bias corrections in float64, as Adam's Python floats
-    torch._foreach_mul_(m, 1 - (1 - b1) * okf)  # b1 where stepping, 1 where skipped
-    torch._foreach_add_(m, grads, alpha=1 - b1)
-    torch._foreach_mul_(v, 1 - (1 - b2) * okf)
-    torch._foreach_addcmul_(v, v_grads, v_grads, value=1 - b2)
-    denom = torch._foreach_sqrt(v)
-    torch._foreach_div_(denom, (1 - b2 ** t).sqrt().to(okf.dtype))
-    torch._foreach_add_(denom, eps)
-    # as Adam(capturable=True): p += m / (denom / -step_size); skipped: step_size 0, m / inf = 0
-    torch._foreach_div_(denom, (-lr * okf / (1 - b1 ** t)).to(okf.dtype))
-    torch._foreach_addcdiv_(params, m, denom)
-
-
-def unflatten(params, flat: torch.Tensor) -> list:
-    """Views of a flat vector shaped like ``params`` (no copy)."""
-    out, i = [], 0
-    for p in params:
-        out.append(flat[i:i + p.numel()].view_as(p))
-        i += p.numel()
-    return out
-
-
-def assign_flat_grad(params, flat: torch.Tensor) -> None:
-    i = 0
-    for p in params:
-        n = p.numel()
-        p.grad = flat[i:i + n].view_as(p)  # views into the fresh flat update, no copy
-        i += n
-
-
-class SacLearner:
-    """The networks, optimisers and entropy coefficient of a SAC script (what its update steps
-    change), built from the script's own ``Actor`` and ``Critics``; its checkpoint contents."""
-
-    PARTS = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "a_optimizer")
-
-    def __init__(self, args, obs_dim: int, act_dim: int, device, actor_cls, critics_cls):
-        self.args, self.device = args, device
-        self.actor = actor_cls(obs_dim, act_dim, args).to(device)
-        self.qf = critics_cls(obs_dim, act_dim, args).to(device)
-        self.qf_target = critics_cls(obs_dim, act_dim, args).to(device)
-        self.qf_target.load_state_dict(self.qf.state_dict())
-        self.actor_params = list(self.actor.parameters())
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr)
-        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=args.policy_lr)
-        self.target_entropy = -float(act_dim)
-        self.log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
-                                      requires_grad=True)
-        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
-        self.q_params, self.target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
-        # 0-d device tensors updated in place: a captured step reads the current values
-        self.alpha_t = torch.zeros((), device=device)
-        self.energy_scale = torch.ones((), device=device)  # s, set once when learning starts
-        self.skipped = torch.zeros((), dtype=torch.long, device=device)  # updates skipped for a NaN/inf
-        self.refresh_alpha()
-        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
-            adam_init(o)  # the state in place from the start (captured steps update it)
-
-    def refresh_alpha(self) -> None:
-        with torch.no_grad():
-            a = self.log_alpha[0].exp() if self.args.autotune else torch.full_like(self.alpha_t, self.args.alpha)
-            self.alpha_t.copy_(a)
-
-    def alpha(self) -> float:
-        return float(self.alpha_t)
-
-    def state_dict(self) -> dict:
-        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone()}
-
-    def load_state_dict(self, c: dict) -> None:
-        for k in self.PARTS:
-            getattr(self, k).load_state_dict(c[k])
-        self.log_alpha.data.copy_(c["log_alpha"])
-        self.refresh_alpha()
-        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
-            adam_init(o)
-
-
 @dataclasses.dataclass
 class SacRunArgs(run_harness.RunArgs):
     """The flags every SAC script shares beyond :class:`run_harness.RunArgs`: how the update steps run."""
@@ -502,17 +254,8 @@ class SacRunArgs(run_harness.RunArgs):
     compile: bool = False
     """torch.compile the critic step and the actor step, each whole (losses, gradients, projection, Adam)"""
     cudagraphs: bool = False
-    """CUDA only: capture the (compiled) steps in CUDA graphs and replay them. NOT YET RUN ON A GPU (written
-    blind, issue 12): check the losses against a run without it before relying on it"""
-
-
-def compile_step(fn, args):
-    """``fn`` (no arguments) as the run executes it: eager, ``torch.compile``d (``--compile``; one
-    graph, no breaks), and/or captured in a CUDA graph (``--cudagraphs``)."""
-    if args.compile:
-        torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
-        fn = torch.compile(fn, fullgraph=True)
-    return CudaGraphStep(fn) if args.cudagraphs else fn
+    """CUDA only: capture the (compiled) steps in CUDA graphs and replay them. NOT YET RUN ON A GPU:
+    check the losses against a run without it before relying on it"""
 
 
 class CudaGraphStep:
@@ -520,7 +263,7 @@ class CudaGraphStep:
     ``warmup`` eager calls on a side stream, then replayed. The outputs are the graph's static
     tensors: each replay overwrites them (clone what must outlive the next call). Every call
     performs one real update: the capturing call replays right after the capture.
-    NOT YET RUN ON A GPU (issue 12)."""
+    NOT YET RUN ON A GPU."""
 
     def __init__(self, fn, warmup: int = 3):
         self.fn, self.warmup, self.graph, self.out, self.n = fn, warmup, None, None, 0
@@ -542,31 +285,6 @@ class CudaGraphStep:
             self.out = self.fn()
         self.graph.replay()
         return self.out
-
-
-def make_steps(args, L, rb, stats, update_critics, update_actor, wrap=None):
-    """The loop's two steps, built once: ``critic_step()`` samples a batch (into the buffer's
-    static batch) and takes the critics' TD step; ``actor_step(diagnose)`` takes the actor's
-    (and alpha's) step on that same batch. Each runs as :func:`compile_step` says (or as
-    ``wrap(fn)`` says: the tests trace them with ``fullgraph=True``)."""
-    import inspect
-
-    rb.reserve(args.batch_size)
-    has_diag = "diagnose" in inspect.signature(update_actor).parameters
-
-    def critic_step():
-        return update_critics(L, rb.sample(args.batch_size), stats)
-
-    def actor_step():
-        return update_actor(L, rb.batch(), stats, False) if has_diag else update_actor(L, rb.batch(), stats)
-
-    def actor_step_diag():
-        return update_actor(L, rb.batch(), stats, True)
-
-    wrap = wrap or (lambda fn: compile_step(fn, args))
-    critic, actor = wrap(critic_step), wrap(actor_step)
-    actor_diag = wrap(actor_step_diag) if has_diag else None
-    return critic, lambda diagnose=False: actor_diag() if diagnose else actor()
 
 
 def log_scalars(writer, step: int, logs: dict, diag: dict, L, s: dict, sps: int) -> None:
@@ -643,6 +361,24 @@ def save_checkpoint(path: str, full: bool, script: str, args, s: dict, L, obs_rm
         c.update(L.state_dict(), resumable=True, buffer=rb.state_dict() if args.checkpoint_buffer else None,
                  rng=run_harness.rng_state(L.device, warmup=rng), env_state=envs.env_state(env), obs=obs)
     run_harness.save_atomic(c, path)
+
+
+def evaluate_and_checkpoint(script: str, args, s: dict, L, obs_rms, rb, rng, env, obs, writer, progress) -> None:
+    """After env step ``s["global_step"]``: the evaluation every ``--eval-every`` steps and at the end
+    (a new best return writes ``checkpoints/best.pt``), and ``checkpoints/last.pt`` (everything a
+    resume needs) every ``--checkpoint-every`` steps and at the end."""
+    step, last = s["global_step"], s["global_step"] == args.total_timesteps
+    where = os.path.join(args.run_dir, "checkpoints")
+    if (args.eval_every and step % args.eval_every == 0) or last:
+        ev = evaluate(L.actor, obs_rms.torch_stats(), args, L.device, make_env, L.qf, s["energy_scale"])
+        for k, v in ev.items():
+            writer.add_scalar(f"eval/{k}", v, step)
+        progress.write(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}")
+        if ev["return"] > s["best_eval"]:
+            s["best_eval"] = ev["return"]
+            save_checkpoint(os.path.join(where, "best.pt"), False, script, args, s, L, obs_rms, rb, rng, env, obs)
+    if (args.checkpoint_every and step % args.checkpoint_every == 0) or last:
+        save_checkpoint(os.path.join(where, "last.pt"), True, script, args, s, L, obs_rms, rb, rng, env, obs)
 
 
 def restore(ckpt: dict, L, obs_rms, rb, rng, env, s: dict):

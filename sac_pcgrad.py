@@ -41,8 +41,8 @@ import torch.nn.functional as F
 import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
-from sac_common import (ObsNormalizer, ReplayBuffer, adam_moments, adam_precond, adam_step,  # noqa: F401
-                        assign_flat_grad, log_scalars, make_env, normalize, step_diagnostics, unflatten)
+from sac_common import ObsNormalizer, ReplayBuffer, log_scalars, make_env, normalize
+from sac_optim import adam_apply, adam_init, adam_precond, all_finite, step_diagnostics, unflatten
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
@@ -351,11 +351,53 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
 
 
 # ----------------------------------------------------------------------------- training
-class Learner(sac_common.SacLearner):
-    """The networks, optimisers and entropy coefficient (sac_common.SacLearner) with this file's nets."""
+class Learner:
+    """What the updates change and a checkpoint holds: the actor, the four critics and their
+    targets, the three Adam optimisers and the entropy coefficient alpha."""
+
+    PARTS = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "a_optimizer")
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device):
-        super().__init__(args, obs_dim, act_dim, device, Actor, Critics)
+        self.args, self.device = args, device
+        self.actor = Actor(obs_dim, act_dim, args).to(device)
+        self.qf = Critics(obs_dim, act_dim, args).to(device)
+        self.qf_target = Critics(obs_dim, act_dim, args).to(device)
+        self.qf_target.load_state_dict(self.qf.state_dict())
+        self.actor_params, self.q_params = list(self.actor.parameters()), list(self.qf.parameters())
+        self.target_params = list(self.qf_target.parameters())
+        self.q_optimizer = torch.optim.Adam(self.q_params, lr=args.q_lr)
+        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=args.policy_lr)
+        # alpha = exp(log_alpha) from --alpha; with --autotune tuned towards entropy -act_dim
+        self.target_entropy = -float(act_dim)
+        self.log_alpha = torch.tensor([np.log(args.alpha)] if args.alpha > 0 else [-30.0], device=device,
+                                      requires_grad=True)
+        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+        # 0-d device tensors updated in place: a compiled or captured update reads the current values
+        self.alpha_t = torch.zeros((), device=device)
+        self.energy_scale = torch.ones((), device=device)  # s, the warm-up's mean energy per step
+        self.skipped = torch.zeros((), dtype=torch.long, device=device)  # updates skipped for a NaN/inf
+        self.refresh_alpha()
+        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
+            adam_init(o)  # Adam's state made up front: the updates change it in place
+
+    def refresh_alpha(self) -> None:
+        with torch.no_grad():
+            a = self.log_alpha[0].exp() if self.args.autotune else torch.full_like(self.alpha_t, self.args.alpha)
+            self.alpha_t.copy_(a)
+
+    def alpha(self) -> float:
+        return float(self.alpha_t)
+
+    def state_dict(self) -> dict:
+        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone()}
+
+    def load_state_dict(self, c: dict) -> None:
+        for k in self.PARTS:
+            getattr(self, k).load_state_dict(c[k])
+        self.log_alpha.data.copy_(c["log_alpha"])
+        self.refresh_alpha()
+        for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
+            adam_init(o)
 
 
 def update_critics(L: Learner, data: dict, stats) -> dict:
@@ -373,8 +415,8 @@ def update_critics(L: Learner, data: dict, stats) -> dict:
     per_member = ((q - targets) ** 2).mean(1)
     loss = per_member.sum()
     grads = torch.autograd.grad(loss, L.q_params)
-    ok = sac_common.all_finite(grads, loss)  # a NaN/inf loss or gradient skips the step (no host sync)
-    sac_common.adam_apply(L.q_optimizer, L.q_params, grads, ok)
+    ok = all_finite(grads, loss)  # a NaN/inf loss or gradient skips the step (no host sync)
+    adam_apply(L.q_optimizer, L.q_params, grads, ok)
     L.skipped.add_((~ok).long())
     q_vals = q.detach().mean(1)
     return {**{f"losses/{n}": per_member[i].detach() for i, n in enumerate(("qf1_loss", "qf2_loss", "qfe1_loss", "qfe2_loss"))},
@@ -394,14 +436,14 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     if diagnose:
         st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts, v_grad))
     grads = unflatten(L.actor_params, update)
-    ok = sac_common.all_finite(grads)
-    sac_common.adam_apply(L.actor_optimizer, L.actor_params, grads, ok,
+    ok = all_finite(grads)
+    adam_apply(L.actor_optimizer, L.actor_params, grads, ok,
                           None if v_grad is None else unflatten(L.actor_params, v_grad))
     if args.autotune:
         alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
         grad_alpha = torch.autograd.grad(alpha_loss, [L.log_alpha])
-        ok_alpha = sac_common.all_finite(grad_alpha, alpha_loss)
-        sac_common.adam_apply(L.a_optimizer, [L.log_alpha], grad_alpha, ok_alpha)
+        ok_alpha = all_finite(grad_alpha, alpha_loss)
+        adam_apply(L.a_optimizer, [L.log_alpha], grad_alpha, ok_alpha)
         ok = ok & ok_alpha
         L.refresh_alpha()
     L.skipped.add_((~ok).long())
@@ -410,7 +452,7 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
             **{f"pcgrad/{tags.get(k, k)}": v for k, v in st.items()}}
 
 
-def main(args: Args) -> None:
+def main(args: Args | run_harness.Cli) -> None:
     args, ckpt = run_harness.resume_args(args, SCRIPT)
     sac_common.validate(args, ("diag_every",))
     run_harness.seed_everything(args.seed, args.torch_deterministic)
@@ -419,49 +461,63 @@ def main(args: Args) -> None:
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     L = Learner(args, obs_dim, act_dim, device)
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm, device)
-    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # memory is touched only as it fills (CPU)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.batch_size)  # memory touched as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
     s = {"global_step": 0, "energy_scale": None, "best_eval": -np.inf, "skipped_updates": 0, "physics_resets": 0}
     obs, _ = env.reset(seed=args.seed)
     if ckpt is not None:
         env, obs, s = sac_common.restore(ckpt, L, obs_rms, rb, rng, env, s)
+        L.energy_scale.fill_(s["energy_scale"] or 1.0)
     writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
                                   s["global_step"], ckpt is not None, device)
     progress = sac_common.make_progress(args, s["global_step"], device)
-    stager, stats = sac_common.Stager(obs_dim, act_dim, device), obs_rms.torch_stats()
-    stager.put_obs(obs)
-    critic_step, actor_step = sac_common.make_steps(args, L, rb, stats, update_critics, update_actor)
-    if s["energy_scale"] is not None:
-        L.energy_scale.fill_(s["energy_scale"])
 
-    def checkpoint(path: str, full: bool, obs) -> None:  # the loop's state comes in as arguments
-        sac_common.save_checkpoint(path, full, SCRIPT, args, s, L, obs_rms, rb, rng, env, obs)
+    # the updates read the normaliser's statistics and the sampled batch, tensors both rewritten in place
+    stats, data = obs_rms.torch_stats(), rb.batch
+    critic_update = lambda: update_critics(L, data, stats)  # noqa: E731
+    actor_update = lambda: update_actor(L, data, stats, diagnose=False)  # noqa: E731
+    actor_update_diag = lambda: update_actor(L, data, stats, diagnose=True)  # noqa: E731
+    if args.compile:  # each update one graph: losses, gradients, projection, Adam
+        torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
+        critic_update, actor_update, actor_update_diag = (
+            torch.compile(f, fullgraph=True) for f in (critic_update, actor_update, actor_update_diag))
+    if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
+        critic_update, actor_update, actor_update_diag = (
+            sac_common.CudaGraphStep(f) for f in (critic_update, actor_update, actor_update_diag))
 
     start_time, logs, diag = time.time(), {}, {}
     if s["global_step"] >= args.learning_starts:
         progress.mark("learning")
     for global_step in range(s["global_step"], args.total_timesteps):
-        obs_rms.update(stager.obs)
+        # ALGO LOGIC: act (uniform random actions during the warm-up), step the env, store the transition
+        obs_t = torch.as_tensor(np.asarray(obs, np.float32), device=device)
+        obs_rms.update(obs_t)
         if global_step < args.learning_starts:
             action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         else:
             with torch.no_grad():
-                action = stager.action(L.actor.sample(normalize(stager.obs.unsqueeze(0), stats))[0])
-        obs = sac_common.env_step(env, action, obs, stager, rb, writer, progress, s, global_step)
+                action = L.actor.sample(normalize(obs_t.unsqueeze(0), stats))[0][0].cpu().numpy()
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        s["physics_resets"] += int(bool(info.get("physics_unstable", False)))
+        if "episode" in info:
+            sac_common.log_episode(writer, progress, info, global_step)
+        rb.add(obs, next_obs, action, reward, info["energy"], float(terminated))
+        obs = env.reset()[0] if terminated or truncated else next_obs
 
-        # ALGO LOGIC: critic step every env step, delayed actor steps, target networks
+        # ALGO LOGIC: a critic update every env step, delayed actor updates, target networks
         if global_step >= args.learning_starts:
-            if s["energy_scale"] is None:
-                s["energy_scale"] = max(float(rb.energy[:rb.size].mean()), 1e-6)
+            if s["energy_scale"] is None:  # s, fixed once: the warm-up's mean energy per step
+                s["energy_scale"] = max(float(rb.column("energy")[:rb.size].mean()), 1e-6)
                 L.energy_scale.fill_(s["energy_scale"])
                 progress.mark("learning")
-            logs.update(critic_step())
+            rb.sample(args.batch_size)  # into `data`
+            logs.update(critic_update())
             if global_step % args.policy_frequency == 0:
                 diagnose = bool(args.diag_every) and global_step % args.diag_every == 0
                 for _ in range(args.policy_frequency):
-                    for k, v in actor_step(diagnose).items():
+                    for k, v in (actor_update_diag if diagnose else actor_update)().items():
                         if k.startswith("pcgrad/"):
-                            diag.setdefault(k, []).append(v.clone())  # a captured step reuses v
+                            diag.setdefault(k, []).append(v.clone())  # a captured update reuses v
                         else:
                             logs[k] = v
             if global_step % args.target_network_frequency == 0:
@@ -471,18 +527,9 @@ def main(args: Args) -> None:
                 sps = int((global_step + 1 - progress.start) / (time.time() - start_time))
                 log_scalars(writer, global_step, logs, diag, L, s, sps)
 
-        step = s["global_step"] = global_step + 1
-        progress.update(step)
-        if (args.eval_every and step % args.eval_every == 0) or step == args.total_timesteps:
-            ev = sac_common.evaluate(L.actor, stats, args, device, make_env, L.qf, s["energy_scale"])
-            for k, v in ev.items():
-                writer.add_scalar(f"eval/{k}", v, step)
-            progress.write(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}")
-            if ev["return"] > s["best_eval"]:
-                s["best_eval"] = ev["return"]
-                checkpoint(os.path.join(args.run_dir, "checkpoints", "best.pt"), False, obs)
-        if (args.checkpoint_every and step % args.checkpoint_every == 0) or step == args.total_timesteps:
-            checkpoint(os.path.join(args.run_dir, "checkpoints", "last.pt"), True, obs)
+        s["global_step"] = global_step + 1
+        progress.update(s["global_step"])
+        sac_common.evaluate_and_checkpoint(SCRIPT, args, s, L, obs_rms, rb, rng, env, obs, writer, progress)
 
     env.close()
     progress.close()

@@ -17,8 +17,8 @@ methods interleaved so machine noise hits all alike), observation 223 / action
   the two actor VJPs as one batched backward; what the scripts use).
 
 Part 1b (``--modes``), the scripts' own steps as the loop runs them
-(``sac_common.make_steps``: buffer sampling, critic TD step, actor step with Adam,
-alpha), ms per env step (one critic + one actor step), per script and mode:
+(as each script's ``main`` builds and wraps them: buffer sampling, critic TD step, actor step
+with Adam, alpha), ms per env step (one critic + one actor step), per script and mode:
 ``eager``, ``compile`` (``torch.compile``, inductor) and ``cudagraphs`` (compile +
 CUDA-graph capture; CUDA only). ``--device cuda`` runs it all on the GPU, with
 ``torch.cuda.synchronize()`` around every timed region (else only the kernel
@@ -55,6 +55,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import sac_lambda  # noqa: E402
 import sac_pcgrad  # noqa: E402
+import sac_optim  # noqa: E402
 import sac_pegrad  # noqa: E402
 
 
@@ -75,9 +76,31 @@ def timeit(fn, iters: int) -> float:
     return (time.perf_counter() - t0) / iters * 1e3
 
 
+def script_updates(mod, args, L, rb, stats):
+    """``critic()`` (sample a batch, then the critic update) and ``actor()`` (the actor update, no
+    diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` / ``--cudagraphs``."""
+    import sac_common
+
+    data = rb.batch
+    critic_update = lambda: mod.update_critics(L, data, stats)  # noqa: E731
+    actor_update = ((lambda: mod.update_actor(L, data, stats)) if mod is sac_lambda  # noqa: E731
+                    else (lambda: mod.update_actor(L, data, stats, diagnose=False)))
+    if args.compile:
+        torch._dynamo.config.trace_autograd_ops = True
+        critic_update, actor_update = (torch.compile(f, fullgraph=True) for f in (critic_update, actor_update))
+    if args.cudagraphs:
+        critic_update, actor_update = (sac_common.CudaGraphStep(f) for f in (critic_update, actor_update))
+
+    def critic():
+        rb.sample(args.batch_size)
+        return critic_update()
+
+    return critic, actor_update
+
+
 def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: int, iters: int, repeats: int,
                     modes) -> dict:
-    """ms per env step (critic step + actor step, built by ``sac_common.make_steps``) per script and mode."""
+    """ms per env step (critic step + actor step, as the scripts' ``main`` wraps them) per script and mode."""
     import sac_common
 
     out = {}
@@ -96,7 +119,7 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
             rb.size, rb.pos = 10_000, 0
             rb.size_t.fill_(10_000.0)
             norm = sac_common.ObsNormalizer(obs_dim, device=DEVICE)
-            critic, actor = sac_common.make_steps(args, L, rb, norm.torch_stats(), mod.update_critics, mod.update_actor)
+            critic, actor = script_updates(mod, args, L, rb, norm.torch_stats())
 
             def one():
                 critic()
@@ -109,7 +132,7 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
 
 
 def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
-    """The script's two steps (``sac_common.make_steps``) on a filled random buffer."""
+    """The script's two steps (as its ``main`` wraps them) on a filled random buffer."""
     import sac_common
 
     torch.manual_seed(0)
@@ -122,7 +145,7 @@ def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
     rb.size, rb.pos = 10_000, 0
     rb.size_t.fill_(10_000.0)
     norm = sac_common.ObsNormalizer(obs_dim, device=DEVICE)
-    critic, actor = sac_common.make_steps(args, L, rb, norm.torch_stats(), mod.update_critics, mod.update_actor)
+    critic, actor = script_updates(mod, args, L, rb, norm.torch_stats())
 
     def one():
         critic()
@@ -243,7 +266,7 @@ def update_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden:
         q_opt.step()
 
     def step_with(flat):
-        sac_pegrad.assign_flat_grad(params, flat)
+        sac_optim.assign_flat_grad(params, flat)
         a_opt.step()
 
     def actor_lambda():

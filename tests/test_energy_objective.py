@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import sac_common
+import sac_optim
 import sac_pcgrad
 import sac_pegrad
 from tests.test_sac import real_minibatch  # the same cheetah-run minibatch as the gradient tests
@@ -70,8 +70,8 @@ def _warmed(module, project, x, steps=500, projection="plain"):
     for i in range(steps):
         torch.manual_seed(100 + i)
         g_r, g_e, *_ = module.actor_gradients(actor, qf, x, 0.2, 3.7, params)
-        pre = module.adam_precond(opt, params, g_r) if projection == "adam" else None
-        module.assign_flat_grad(params, project(g_r, g_e, pre)[0])
+        pre = sac_optim.adam_precond(opt, params, g_r) if projection == "adam" else None
+        sac_optim.assign_flat_grad(params, project(g_r, g_e, pre)[0])
         opt.step()
     return actor, qf, params, opt
 
@@ -80,7 +80,7 @@ def _applied_step(opt, params, grad):
     """What Adam's step() really does with ``grad`` (then state and parameters are put back)."""
     theta0 = torch.nn.utils.parameters_to_vector(params).detach().clone()
     saved = copy.deepcopy(opt.state_dict())
-    sac_pegrad.assign_flat_grad(params, grad.clone())
+    sac_optim.assign_flat_grad(params, grad.clone())
     opt.step()
     step = torch.nn.utils.parameters_to_vector(params).detach() - theta0
     torch.nn.utils.vector_to_parameters(theta0, params)
@@ -101,11 +101,11 @@ def test_adam_preconditioned_projection_survives_the_optimiser(name):
         g_e = g_e - 2.0 * (g_r @ g_e).abs() / (g_r @ g_r) * g_r
     cosines = {}
     for projection in ("plain", "adam"):
-        pre = module.adam_precond(opt, params, g_r) if projection == "adam" else None
+        pre = sac_optim.adam_precond(opt, params, g_r) if projection == "adam" else None
         update, stats = project(g_r, g_e, pre)
         full, task = _applied_step(opt, params, update), _applied_step(opt, params, g_r)
         # the diagnostic's model of the step is the step Adam takes
-        torch.testing.assert_close(module.adam_step(opt, params, update), full, rtol=1e-6, atol=1e-12)
+        torch.testing.assert_close(sac_optim.adam_step(opt, params, update), full, rtol=1e-6, atol=1e-12)
         d_e = full - task
         cosines[projection] = float(g_r @ d_e / (g_r.norm() * d_e.norm()))
         if projection == "plain":  # Euclidean orthogonality holds for the gradient handed over...
@@ -135,7 +135,7 @@ def _update(module, project, energy_scale, energy_loss, energy_units, projection
     actor, qf, params, opt = opt_state
     torch.manual_seed(11)
     g_r, g_e, *_ = module.actor_gradients(actor, qf, x, 0.2, energy_scale, params, energy_loss, energy_units)
-    pre = module.adam_precond(opt, params, g_r) if projection == "adam" else None
+    pre = sac_optim.adam_precond(opt, params, g_r) if projection == "adam" else None
     return project(g_r, g_e, pre)[0]
 
 
@@ -206,11 +206,11 @@ def test_second_moment_task_keeps_the_task_step():
     def warmed(kind):
         p = p0.clone().requires_grad_(True)
         opt = torch.optim.Adam([p], lr=1e-3)
-        sac_common.adam_init(opt)
+        sac_optim.adam_init(opt)
         ok = torch.tensor(True)
         for g, e in zip(gs, es):
             upd = g if kind == "task-only" else g + e
-            sac_common.adam_apply(opt, [p], [upd], ok, [g] if kind == "task" else None)
+            sac_optim.adam_apply(opt, [p], [upd], ok, [g] if kind == "task" else None)
         return p, opt
 
     p_ref, o_ref = warmed("task-only")
@@ -222,11 +222,11 @@ def test_second_moment_task_keeps_the_task_step():
         if kind == "task":
             torch.testing.assert_close(v, o_ref.state[p_ref]["exp_avg_sq"], rtol=1e-12, atol=0)
         vg = g if kind == "task" else None
-        steps[kind] = sac_common.adam_step(opt, [p], g, vg)  # the task step in this state
+        steps[kind] = sac_optim.adam_step(opt, [p], g, vg)  # the task step in this state
         # the diagnostics' model of the step is the step adam_apply takes (for a whole update g + e)
-        predicted = sac_common.adam_step(opt, [p], g + e, vg)
+        predicted = sac_optim.adam_step(opt, [p], g + e, vg)
         before = p.detach().clone()
-        sac_common.adam_apply(opt, [p], [g + e], torch.tensor(True), None if vg is None else [vg])
+        sac_optim.adam_apply(opt, [p], [g + e], torch.tensor(True), None if vg is None else [vg])
         torch.testing.assert_close(p.detach() - before, predicted, rtol=1e-10, atol=1e-15)
     ratio = float(steps["update"].norm() / steps["task"].norm())
     assert ratio < 0.8, ratio  # measured ~0.71 = 1/sqrt(2): v doubled by the energy part
@@ -239,7 +239,7 @@ def test_second_moment_flag_reaches_the_optimiser(monkeypatch, module):
     from tests.test_sac_compile import built
 
     seen = {}
-    real = sac_common.adam_apply
+    real = sac_optim.adam_apply
 
     def spy(opt, params, grads, ok, v_grads=None):
         if params is L.actor_params:
@@ -247,7 +247,7 @@ def test_second_moment_flag_reaches_the_optimiser(monkeypatch, module):
             seen["update"] = torch.cat([x.reshape(-1) for x in grads]).clone()
         return real(opt, params, grads, ok, v_grads)
 
-    monkeypatch.setattr(sac_common, "adam_apply", spy)
+    monkeypatch.setattr(module, "adam_apply", spy)  # the name the script's update_actor calls
     for kind in ("update", "task"):
         extra = {"energy_cap": "task"} if module is sac_pegrad else {}
         args, L, rb, stats = built(module, "mlp", True, second_moment=kind, **extra)

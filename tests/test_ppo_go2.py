@@ -345,7 +345,7 @@ def test_checkpoint_from_before_the_energy_value_coef_rename_resumes(tmp_path):
     ck["args"]["energy_scale"] = ck["args"].pop("energy_value_coef")  # the old layout
     torch.save(ck, last)
     resumed = P.parse_args(["--resume", b, "--total-timesteps", "192"])
-    assert resumed.energy_value_coef == 2e-3
+    assert resumed.args.energy_value_coef == 2e-3
     P.main(resumed)
     sa, sb = scalars(a), scalars(b)
     timing = ("charts/SPS", "charts/rollout_seconds", "charts/update_seconds")

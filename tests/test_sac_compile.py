@@ -8,6 +8,7 @@ import torch
 
 import sac_common
 import sac_lambda
+import sac_optim
 import sac_pcgrad
 import sac_pegrad
 from tests.test_sac import TINY, scalars
@@ -31,6 +32,26 @@ def built(module, arch, autotune, obs_dim=7, act_dim=3, n=200, **extra):
     return args, L, rb, norm.torch_stats()
 
 
+def update_steps(module, args, L, rb, stats, wrap):
+    """The script's updates as its main wraps them (``wrap``: ``torch.compile(fullgraph=True)``):
+    ``critic()`` samples the batch (outside the graph, as the loop does) and takes the critic
+    update; ``actor(diagnose)`` the actor update on the same batch."""
+    data = rb.batch
+    critic_update = wrap(lambda: module.update_critics(L, data, stats))
+    if module is sac_lambda:
+        plain = wrap(lambda: module.update_actor(L, data, stats))
+        diag = plain
+    else:
+        plain = wrap(lambda: module.update_actor(L, data, stats, diagnose=False))
+        diag = wrap(lambda: module.update_actor(L, data, stats, diagnose=True))
+
+    def critic():
+        rb.sample(args.batch_size)
+        return critic_update()
+
+    return critic, lambda diagnose=False: diag() if diagnose else plain()
+
+
 @pytest.mark.parametrize("autotune", [True, False])
 @pytest.mark.parametrize("arch", ["mlp", "simba"])
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
@@ -47,8 +68,8 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     args, L, rb, stats = built(module, arch, autotune, **extra)
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True
-    critic, actor = sac_common.make_steps(args, L, rb, stats, module.update_critics, module.update_actor,
-                                          wrap=lambda fn: torch.compile(fn, fullgraph=True, backend="eager"))
+    critic, actor = update_steps(module, args, L, rb, stats,
+                                 wrap=lambda fn: torch.compile(fn, fullgraph=True, backend="eager"))
     before = [p.detach().clone() for p in L.actor_params]
     out = critic()  # fullgraph=True: a graph break would raise here
     assert all(torch.isfinite(v).all() for v in out.values())
@@ -61,7 +82,8 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
 
 def test_twenty_training_steps_do_not_recompile(tmp_path, monkeypatch):
     """The buffer grows, alpha is tuned, the energy scale is set, diagnostics come and go: no recompiles."""
-    monkeypatch.setattr(sac_common, "compile_step", lambda fn, args: torch.compile(fn, fullgraph=True, backend="eager"))
+    real = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, **{**kw, "backend": "eager"}))
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True
     monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
@@ -111,7 +133,7 @@ def test_masked_adam_is_torch_adam_and_skips_bit_for_bit():
     ref = [p.clone().requires_grad_(True) for p in ps]
     mine = [p.clone().requires_grad_(True) for p in ps]
     o_ref, o_mine = torch.optim.Adam(ref, lr=1e-2), torch.optim.Adam(mine, lr=1e-2)
-    sac_common.adam_init(o_mine)
+    sac_optim.adam_init(o_mine)
     for k in range(6):
         gs = [torch.randn_like(p) for p in ps]
         if k == 3:  # a NaN: the step is skipped, nothing changes
@@ -122,9 +144,9 @@ def test_masked_adam_is_torch_adam_and_skips_bit_for_bit():
             for p, g in zip(ref, gs):
                 p.grad = g
             o_ref.step()
-        ok = sac_common.all_finite(gs)
+        ok = sac_optim.all_finite(gs)
         assert bool(ok) == (k != 3)
-        sac_common.adam_apply(o_mine, mine, gs, ok)
+        sac_optim.adam_apply(o_mine, mine, gs, ok)
         if k == 3:
             now = [p.detach() for p in mine] + [t for st in o_mine.state.values() for t in st.values()]
             assert all(torch.equal(a, b) for a, b in zip(snap, now))
