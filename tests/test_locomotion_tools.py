@@ -219,3 +219,33 @@ def test_phase_diagnostics_on_a_tiny_real_pegrad_and_base_run(tmp_path):
     cos = [float(c) for c in rows[("cos(g_R, ref)", "PEGrad")]]
     assert all(0 <= x <= 1 for x in cap) and all(-1 <= x <= 1 for x in cos)
     assert "| cartpole-balance | PEGrad | 1 | 400 |" in p.stdout and p.stdout.count("| yes |") == 2
+
+
+# ============================================================================ the protocol
+ENERGY_FLAGS = ("--energy-loss", "--energy-units", "--projection", "--energy-grad", "--task-ref", "--energy-cap",
+                "--second-moment")
+
+
+def test_locomotion_conf_tunes_on_two_tasks_and_pins_every_energy_option(tmp_path):
+    import shlex
+
+    conf = REPO / "scripts" / "sweeps" / "cpu_locomotion.conf"
+    p = sh(["bash", REPO / "scripts" / "sweep.sh", "--list", "--config", conf, "--root", tmp_path, "--python", "python",
+            "--methods", "base,pegrad-ema-taskcap-vtask,pegrad-paper,pegrad-ema-taskcap-vtask-mean,"
+                         "pegrad-ema-adam-taskcap-vtask"])
+    cmds = {tuple(ln.split("\t")[0].split("/")[-3:]): shlex.split(ln.split("\t")[1]) for ln in p.stdout.splitlines()}
+    assert {k[0] for k in cmds} == {"cheetah-run", "quadruped-walk"}  # hopper-stand, quadruped-run: confirmation only
+    assert len(cmds) == 2 * 5 * 3
+    for (task, method, seed), cmd in cmds.items():
+        assert cmd[cmd.index("--total-timesteps") + 1] == "300000"
+        i = cmd.index("--arch")
+        assert cmd[i:i + 4] == ["--arch", "mlp", "--hidden-dim", "64"] and "--compile" in cmd
+        assert cmd[cmd.index("--eval-every") + 1] == "10000" and cmd[cmd.index("--eval-episodes") + 1] == "10"
+        if method == "base":
+            assert cmd[1].endswith("sac_lambda.py") and cmd[cmd.index("--lam") + 1] == "0"
+            continue
+        assert cmd[1].endswith("sac_pegrad.py") and all(f in cmd for f in ENERGY_FLAGS), (method, cmd)
+    paper = cmds[("cheetah-run", "pegrad-paper", "seed1")]
+    assert [paper[paper.index(f) + 1] for f in ENERGY_FLAGS] == ["paper", "raw", "plain", "sample", "minibatch", "ref", "update"]
+    default = cmds[("cheetah-run", "pegrad-ema-taskcap-vtask", "seed1")]
+    assert [default[default.index(f) + 1] for f in ENERGY_FLAGS] == ["paper", "raw", "plain", "sample", "ema", "task", "task"]
