@@ -9,7 +9,10 @@ event files; a resumed run's re-logged steps replaced by the resumed session's).
 
   (i)  ``Runs``: per run, the last evaluation's step, return and energy per step and whether it
        has finished (DONE): the state of a sweep still running;
-  (ii) per task, one row per diagnostic and method and one column per phase. A phase ``(a, b]``
+  (ii) ``Plateau``: per run with at least 2K evaluations (``--plateau K``, default 3), the mean
+       return of its last K evaluations against the K before them, and the first evaluation
+       at >= 90 % of the last K's mean: whether the budget has reached the plateau;
+  (iii) per task, one row per diagnostic and method and one column per phase. A phase ``(a, b]``
        holds the points logged at steps a < step <= b (an evaluation at step b judges the policy
        trained up to b); a run's value is the mean of its points in the phase (non-finite ones
        left out), a cell the mean over seeds [min, max over seeds], with the seeds' count when
@@ -115,6 +118,27 @@ def runs_table(runs: list[plot.Run]) -> list[str]:
     return lines + [""]
 
 
+def plateau_table(runs: list[plot.Run], k: int) -> list[str]:
+    """Per run: the mean return of its last ``k`` evaluations, of the ``k`` before them, the rise
+    between the two, and the first evaluation at >= 90 % of the last ``k``'s mean."""
+    lines = ["## Plateau", "",
+             f"Per run: the mean return of the last {k} evaluations, of the {k} before them, the rise from those to "
+             f"these (relative to the earlier), and the first evaluation at ≥ 90 % of the last {k}'s mean.", "",
+             f"| task | method | seed | last {k} | the {k} before | rise | ≥ 90 % from |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    order = plot.method_order({r.method for r in runs})
+    for r in sorted(runs, key=lambda r: (r.task, order.index(r.method), r.seed)):
+        ret = series(r, "eval/return")
+        if ret is None or len(ret[1]) < 2 * k:
+            continue
+        steps, vals = ret
+        last, before = float(vals[-k:].mean()), float(vals[-2 * k:-k].mean())
+        rise = f"{100 * (last - before) / abs(before):+.0f} %" if before != 0 else "–"
+        reach = int(steps[np.argmax(vals >= 0.9 * last)]) if last > 0 else None
+        lines.append(f"| {r.task} | {plot.method_label(r.method)} | {r.seed} | {_fmt(last)} | {_fmt(before)} | {rise} | "
+                     f"{reach if reach is not None else '–'} |")
+    return lines + [""]
+
+
 def phase_tables(runs: list[plot.Run], edges: list[float]) -> list[str]:
     phases = list(zip(edges[:-1], edges[1:]))
     lines: list[str] = []
@@ -151,12 +175,12 @@ def phase_tables(runs: list[plot.Run], edges: list[float]) -> list[str]:
     return lines + [""]
 
 
-def report(runs: list[plot.Run], edges: list[float]) -> str:
+def report(runs: list[plot.Run], edges: list[float], plateau_k: int = 3) -> str:
     head = ["# Diagnostics per phase of training", "",
             "A phase (a, b] holds the points logged at steps a < step ≤ b; a run's value is the mean of its "
             "points there, a cell the mean over seeds [min, max over seeds] (n = the seeds with a point in "
             "the phase, when fewer than all). Made by `scripts/phase_diagnostics.py`.", ""]
-    return "\n".join(head + runs_table(runs) + phase_tables(runs, edges))
+    return "\n".join(head + runs_table(runs) + plateau_table(runs, plateau_k) + phase_tables(runs, edges))
 
 
 def parse_args(argv=None):
@@ -166,12 +190,16 @@ def parse_args(argv=None):
     ap.add_argument("--out", type=Path, default=None, help="markdown file to write (default: stdout only)")
     ap.add_argument("--phases", type=float, nargs="+", metavar="EDGE", default=None,
                     help="phase edges in env steps, ascending (default: thirds of the longest run)")
+    ap.add_argument("--plateau", type=int, default=3, metavar="K",
+                    help="the plateau table compares each run's last K evaluations with the K before (default 3)")
     ap.add_argument("--tasks", default=None, help="comma-separated tasks (default: all found)")
     ap.add_argument("--methods", default=None, help="comma-separated methods (default: all found)")
     ap.add_argument("--seeds", default=None, help="seeds to keep, e.g. 1-3 (default: all found)")
     args = ap.parse_args(argv)
     if args.phases is not None and (len(args.phases) < 2 or sorted(set(args.phases)) != args.phases):
         ap.error("--phases needs at least two strictly ascending edges")
+    if args.plateau < 1:
+        ap.error("--plateau must be >= 1")
     if args.seeds is not None:
         try:
             args.seeds = plot._seed_list(args.seeds)
@@ -197,7 +225,7 @@ def main(argv=None) -> int:
     except plot.PlotError as e:
         print(f"phase_diagnostics.py: {e}", file=sys.stderr)
         return 1
-    text = report(runs, edges)
+    text = report(runs, edges, args.plateau)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)

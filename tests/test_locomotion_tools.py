@@ -189,6 +189,13 @@ def test_phase_diagnostics_on_crafted_runs(tmp_path):
     assert runs == ["| cheetah-run | Base | 1 | 300 | 60 | 1 | no |",
                     "| cheetah-run | PEGrad | 1 | 300 | 30 | 1 | no |",
                     "| cheetah-run | PEGrad | 2 | 300 | 50 | 1 | yes |"]
+    # the plateau table: K = 3 needs 6 evaluations (none here); K = 1: the last against the one before
+    plateau = lambda t: t.split("## Plateau\n", 1)[1].lstrip("\n").split("\n\n", 2)[1].splitlines()[2:]  # noqa: E731
+    assert plateau(text) == []
+    p = sh([PY, PHASES, root, "--plateau", "1"])
+    assert plateau(p.stdout) == ["| cheetah-run | Base | 1 | 60 | 15 | +300 % | 300 |",
+                                 "| cheetah-run | PEGrad | 1 | 30 | 20 | +50 % | 300 |",
+                                 "| cheetah-run | PEGrad | 2 | 50 | 40 | +25 % | 300 |"]
     # default phases: thirds of the longest run (300): (0, 100], (100, 200], (200, 300]
     p = sh([PY, PHASES, root, "--methods", "base"])
     assert "| diagnostic | method | (0, 100] | (100, 200] | (200, 300] |" in p.stdout
