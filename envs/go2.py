@@ -235,6 +235,7 @@ class _SaWTask:
         self.seed(seed)
         n = self.n
         self.commands = np.zeros((n, 3))
+        self.command_ranges = {k: tuple(float(x) for x in v) for k, v in COMMAND_RANGES.items()}
         self.last_actions = np.zeros((n, 12))
         self.air_time = np.zeros((n, 4))
         self.last_contact = np.zeros((n, 4), dtype=bool)
@@ -259,8 +260,8 @@ class _SaWTask:
         rng = self.rngs[i]
         if rng.random() < ZERO_COMMAND_PROB:
             return np.zeros(3)
-        c = np.array([rng.uniform(*COMMAND_RANGES["vx"]), rng.uniform(*COMMAND_RANGES["vy"]),
-                      rng.uniform(*COMMAND_RANGES["wz"])])
+        r = self.command_ranges  # COMMAND_RANGES unless narrowed (Go2VecEnv.set_command_ranges)
+        c = np.array([rng.uniform(*r["vx"]), rng.uniform(*r["vy"]), rng.uniform(*r["wz"])])
         if np.hypot(c[0], c[1]) < SMALL_COMMAND:
             c[:2] = 0.0
         return c
@@ -503,6 +504,26 @@ class Go2VecEnv(Go2VecEnvBase):
             else:
                 self._task.fixed_command = c[0].copy()
 
+    @property
+    def command_ranges(self) -> dict:
+        """The ranges commands are sampled from now: {"vx": (lo, hi), "vy": ..., "wz": ...}."""
+        return dict(self._task.command_ranges)
+
+    def set_command_ranges(self, ranges: dict) -> None:
+        """Sample the commands of the coming resets and resamples from ``ranges`` (keys vx, vy, wz,
+        each (lo, hi), lo <= hi; a missing key keeps its range): a command curriculum, e.g. the PPO
+        script's ``--cmd-curriculum``. The zero-command probability and the small-command rule stay;
+        commands already drawn are kept until their next resample. Part of the env state."""
+        new = dict(self._task.command_ranges)
+        for k, v in ranges.items():
+            if k not in COMMAND_RANGES:
+                raise _err(f"unknown command {k!r}; valid: {', '.join(COMMAND_RANGES)}")
+            lo, hi = (float(x) for x in v)
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+                raise _err(f"command range {k} must be finite with lo <= hi, got {tuple(v)!r}")
+            new[k] = (lo, hi)
+        self._task.command_ranges = new
+
     def restart_episode_clock(self) -> None:
         """Restart every env's episode step counter (the 20 s truncation clock) without a reset,
         so an evaluation window after a burn-in fits in one episode (PPO's standing protocol)."""
@@ -517,7 +538,8 @@ class Go2VecEnv(Go2VecEnvBase):
         arrays, the per-env random streams and the randomised model parameters."""
         t = self._task
         st = {"sim_state": t.sim.state.copy(), "rngs": [r.bit_generator.state for r in t.rngs],
-              "fixed_command": None if t.fixed_command is None else np.array(t.fixed_command)}
+              "fixed_command": None if t.fixed_command is None else np.array(t.fixed_command),
+              "command_ranges": dict(t.command_ranges)}
         st.update({k: np.array(getattr(t, k)) for k in self._TASK_ARRAYS})
         if t.sim._per_env_models:
             st["models"] = [(m.geom_friction.copy(), m.body_mass.copy(), m.body_inertia.copy())
@@ -532,6 +554,10 @@ class Go2VecEnv(Go2VecEnvBase):
         for k in self._TASK_ARRAYS:
             getattr(t, k)[...] = st[k]
         t.fixed_command = st["fixed_command"]
+        if "command_ranges" in st:  # states saved before the ranges could change hold the full ones
+            t.command_ranges = dict(st["command_ranges"])
+        else:
+            t.command_ranges = {k: tuple(float(x) for x in v) for k, v in COMMAND_RANGES.items()}
         for r, s_ in zip(t.rngs, st["rngs"]):
             r.bit_generator.state = s_
         if "models" in st:
