@@ -32,6 +32,10 @@ window, ``tail`` the mean of the second half of the training episodes and ``auc`
 over the training episodes (those ending at one step averaged first). A resumed run may log again from its checkpoint's step: when a run's steps go back,
 what it had logged from that step on is dropped (the resumed session's values win).
 
+``--auc-min X`` (with ``--target``) adds the return AUC to the score card: a task meets the target
+only where the return AUC is also >= X x the reference's (the locomotion target: ``--select final
+--target 0.7 0.95 --auc-min 0.9``), and adds that ratio to summary.md and summary.csv.
+
 Every call also writes ``runs.csv``: the points each run contributed (task, method, seed,
 finished, tag, step, value; the return and energy series the tables and figures are made of, at
 full precision). Commit it with the tables: a ``runs.csv`` given in place of a folder is read as
@@ -487,17 +491,20 @@ CSV_FIELDS = ("task", "method", "label", "n_seeds", "seeds", "return_mean", "ret
               "reference", "steps_mean")
 
 
-def scorecard(rows: list[dict], energy_max: float, return_min: float) -> list[str]:
+def scorecard(rows: list[dict], energy_max: float, return_min: float, auc_min: float | None = None) -> list[str]:
     """Per method: on how many tasks it uses <= energy_max x the reference's energy at >= return_min x
-    its return, and on how many it uses more energy than the reference."""
-    lines = ["", f"Target: energy ≤ {energy_max:g}× and return ≥ {return_min:g}× the reference's (means over seeds).", "",
+    its return (and, with ``auc_min``, >= auc_min x its return AUC: the rows' ``return_auc_rel``), and
+    on how many it uses more energy than the reference."""
+    auc = "" if auc_min is None else f" and return AUC ≥ {auc_min:g}×"
+    lines = ["", f"Target: energy ≤ {energy_max:g}× and return ≥ {return_min:g}×{auc} the reference's (means over seeds).", "",
              "| method | tasks meeting the target | tasks using more energy than the reference | tasks |",
              "| --- | --- | --- | --- |"]
     for m in method_order({r["method"] for r in rows}):
         rs = [r for r in rows if r["method"] == m and r["reference"] and r["method"] != r["reference"]]
         if not rs:
             continue
-        ok = [r["task"] for r in rs if r["energy_rel"] <= energy_max and r["return_rel"] >= return_min]
+        ok = [r["task"] for r in rs if r["energy_rel"] <= energy_max and r["return_rel"] >= return_min
+              and (auc_min is None or r["return_auc_rel"] >= auc_min)]
         more = [r["task"] for r in rs if r["energy_rel"] > 1.0]
         lines.append(f"| {rs[0]['label']} | {len(ok)} {('(' + ', '.join(ok) + ')') if ok else ''} | "
                      f"{len(more)} {('(' + ', '.join(more) + ')') if more else ''} | {len(rs)} |")
@@ -537,12 +544,13 @@ def energy_by_return(runs: list[Run], edges: list[float], energy: str) -> list[s
 
 
 def write_tables(rows: list[dict], out: Path, args, written: list[Path], runs: list[Run]):
+    fields = CSV_FIELDS + (("return_auc_mean", "return_auc_rel") if args.auc_min is not None else ())
     p = out / "summary.csv"
     with open(p, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         for r in rows:
-            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items() if k in CSV_FIELDS})
+            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items() if k in fields})
     written.append(p)
 
     def fmt(x):
@@ -556,18 +564,21 @@ def write_tables(rows: list[dict], out: Path, args, written: list[Path], runs: l
     else:
         head = (f"Selected policy: **{args.select}**; energy: **{args.energy.replace('_', ' ')}** (Σ|τ|); "
                 "mean over seeds [95 % bootstrap CI]; Δenergy relative to the task's reference run.")
+    with_auc = args.auc_min is not None  # one more column: the return AUC's ratio to the reference's
     lines = [head, "",
-             "| task | method | seeds | return | energy | Δenergy vs ref | return vs ref |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| task | method | seeds | return | energy | Δenergy vs ref | return vs ref |" + (" return AUC vs ref |" if with_auc else ""),
+             "| --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if with_auc else "")]
     for r in rows:
         d = "–" if math.isnan(r["energy_change_pct"]) else (
             "ref" if r["method"] == r["reference"] else f"{r['energy_change_pct']:+.1f} %")
         rr = "–" if math.isnan(r["return_rel"]) or r["method"] == r["reference"] else f"{r['return_rel']:.2f}×"
+        ra = "" if not with_auc else (" – |" if math.isnan(r["return_auc_rel"]) or r["method"] == r["reference"]
+                                      else f" {r['return_auc_rel']:.2f}× |")
         lines.append(f"| {r['task']} | {r['label']} | {r['n_seeds']} | {fmt(r['return_mean'])} "
                      f"[{fmt(r['return_ci_low'])}, {fmt(r['return_ci_high'])}] | {fmt(r['energy_mean'])} "
-                     f"[{fmt(r['energy_ci_low'])}, {fmt(r['energy_ci_high'])}] | {d} | {rr} |")
+                     f"[{fmt(r['energy_ci_low'])}, {fmt(r['energy_ci_high'])}] | {d} | {rr} |{ra}")
     if args.target:
-        lines += scorecard(rows, *args.target)
+        lines += scorecard(rows, *args.target, args.auc_min)
     p = out / "summary.md"
     p.write_text("\n".join(lines) + "\n")
     written.append(p)
@@ -693,6 +704,9 @@ def parse_args(argv=None):
     ap.add_argument("--target", type=float, nargs=2, metavar=("ENERGY_MAX", "RETURN_MIN"), default=None,
                     help="add a score card: tasks where a method uses <= ENERGY_MAX x the reference's energy "
                          "at >= RETURN_MIN x its return (e.g. --target 0.6 0.95)")
+    ap.add_argument("--auc-min", type=float, default=None, metavar="AUC_MIN",
+                    help="also require, in the score card, >= AUC_MIN x the reference's return AUC (--select auc's "
+                         "value), and add that ratio to the tables (e.g. --select final --target 0.7 0.95 --auc-min 0.9)")
     ap.add_argument("--diagnostics", action="store_true",
                     help="also write diagnostics.md: per task and method, the PEGrad/PCGrad+ diagnostics, alpha, "
                          "training energy, the energy critic's bias and SPS over the second half of training")
@@ -796,6 +810,12 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     rows = summary_rows(runs, points, args.n_boot)
+    if args.auc_min is not None:  # each row's return AUC, and its ratio to the reference's
+        auc_points = {id(r): select_point(r, "auc", args.energy, args.last_k) for r in runs}
+        auc_rows = {(a["task"], a["method"]): a for a in summary_rows(runs, auc_points, args.n_boot)}
+        for r in rows:
+            r["return_auc_mean"] = auc_rows[(r["task"], r["method"])]["return_mean"]
+            r["return_auc_rel"] = auc_rows[(r["task"], r["method"])]["return_rel"]
     table = write_tables(rows, out, args, written, runs)
     write_runs_csv(runs, out / "runs.csv")
     written.append(out / "runs.csv")

@@ -103,6 +103,21 @@ def test_plot_select_auc_on_a_crafted_runs_csv(tmp_path):
     fin = summary(tmp_path / "final" / "summary.csv")
     assert float(fin[("walker-walk", "pegrad")]["return_rel"]) == 1.0
     assert (tmp_path / "final" / "summary.md").read_text().startswith("Selected policy: **final**;")
+    # the target in one score card: the final evaluation's energy and return and the return AUC;
+    # final energies: base (4 + 6) / 2 = 5, pegrad (4 + 2) / 2 = 3 -> 0.6x at 1.0x return and 0.97x AUC
+    for auc_min, n_ok in (("0.9", 1), ("0.98", 0)):
+        o = tmp_path / f"card{auc_min}"
+        p = sh([PY, PLOT, src, "--select", "final", "--no-figures", "--n-boot", "500", "--out", o,
+                "--target", "0.7", "0.95", "--auc-min", auc_min])
+        card = (o / "summary.md").read_text()
+        assert f"Target: energy ≤ 0.7× and return ≥ 0.95× and return AUC ≥ {auc_min}× the reference's" in card
+        assert f"| PEGrad | {n_ok} " in card
+        assert "| return vs ref | return AUC vs ref |" in card and "| 1.00× | 0.97× |" in card, card
+        row = summary(o / "summary.csv")[("walker-walk", "pegrad")]
+        assert float(row["return_auc_rel"]) == pytest.approx(206.25 / 212.5) and float(row["return_auc_mean"]) == 206.25
+        assert float(row["energy_rel"]) == pytest.approx(0.6)
+    assert "return_auc_rel" not in (tmp_path / "final" / "summary.csv").read_text()  # only when asked
+    assert "AUC" not in (tmp_path / "final" / "summary.md").read_text()
     # the runs.csv written alongside is the input's points: the same command on it gives the same tables
     again = tmp_path / "again"
     sh([PY, PLOT, out / "runs.csv", "--select", "auc", "--no-figures", "--n-boot", "500", "--out", again,
