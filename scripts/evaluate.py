@@ -18,6 +18,11 @@ paper's energy), ``energy_mech_power_per_step`` (mean Σ|τ·ω|), and their epi
 episode) and ``OUT.json`` (each metric's mean and 95 % bootstrap CI over the episodes, plus
 what was evaluated); the summary is printed. ``OUT`` defaults to ``RUN_DIR/eval/<checkpoint>``.
 
+``--protocol-gif PREFIX`` (Go2 checkpoints) renders one robot on the standing and on the walking
+protocol (the same phases: burn-in, measured window, start-up, distance or time limit, slow-down)
+to ``PREFIX_stand.gif`` and ``PREFIX_walk.gif`` (MuJoCo's offscreen renderer, the env's tracking
+camera, every ``--gif-every``-th control step; the standing clip is cut at ``--gif-seconds``).
+
 ``--video`` renders the first episode(s) through the env's own ``render()`` (MuJoCo's offscreen
 renderer, the env's camera; rendering reads the state and does not change the episodes), with
 ``MUJOCO_GL`` if set, else EGL, else OSMesa, whichever works (a one-line message where none
@@ -276,6 +281,61 @@ def go2_protocols(policy, ckpt: dict, args) -> dict:
     return run_protocols(policy, cfg, args.seed)
 
 
+def go2_protocol_gifs(policy, ckpt: dict, prefix: Path, size, every: int, stand_seconds: float) -> dict:
+    """One robot on the standing and the walking protocol (envs.go2_protocols' phases and settings,
+    the nominal robot), rendered to PREFIX_stand.gif and PREFIX_walk.gif; returns {name: (path,
+    frames, fell, distance)}."""
+    import math
+
+    from PIL import Image
+
+    from envs import go2
+    from envs.go2_protocols import EVAL_OPTIONS, ProtocolConfig
+
+    cfg = ProtocolConfig.of(ckpt["args"], robots=1, energy=ckpt["args"].get("energy", "abs_torque"))
+    opts = {"model_options": ckpt.get("env_options", {}).get("model_options"), **EVAL_OPTIONS}
+    out = {}
+
+    def clip(name, command, phases):
+        env = go2.make("saw", seed=0, fixed_command=command, render_mode="rgb_array", render_size=tuple(size), **opts)
+        obs, _ = env.reset()
+        frames, fell, t, x0 = [Image.fromarray(env.render())], False, 0, float(env.sim.qpos[0, 0])
+        for steps, cmd, stop in phases:
+            if cmd is not None:
+                env.set_command(cmd)
+            for _ in range(steps):
+                obs, _, term, trunc, _ = env.step(np.asarray(policy(np.asarray(obs, np.float32)[None]))[0])
+                t += 1
+                if t % every == 0:
+                    frames.append(Image.fromarray(env.render()))
+                if term or trunc:
+                    fell = bool(term)
+                    break
+                if stop is not None and stop(env):
+                    break
+            if fell:
+                break
+        dist = float(env.sim.qpos[0, 0]) - x0
+        env.close()
+        path = Path(f"{prefix}_{name}.gif")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 * go2.DT * every)), loop=0)
+        out[name] = (str(path), len(frames), fell, dist)
+
+    dt = go2.DT
+    clip("stand", (0.0, 0.0, 0.0), [(int(round(cfg.stand_burnin_s / dt)), None, None),
+                                     (int(round(min(cfg.stand_seconds, stand_seconds) / dt)), None, None)])
+    start = {}
+
+    def reached(env):
+        start.setdefault("x", float(env.sim.qpos[0, 0]))
+        return float(env.sim.qpos[0, 0]) - start["x"] >= cfg.walk_distance
+    clip("walk", (cfg.walk_speed, 0.0, 0.0), [(int(round(cfg.walk_startup_s / dt)), None, None),
+                                               (int(math.ceil(2 * cfg.walk_distance / cfg.walk_speed / dt)), None, reached),
+                                               (int(round(cfg.walk_slowdown_s / dt)), (0.0, 0.0, 0.0), None)])
+    return out
+
+
 def summarize(rows: list[dict], n_boot: int) -> dict:
     out = {}
     for m in METRICS:
@@ -298,6 +358,11 @@ def parse_args(argv=None):
     ap.add_argument("--video", type=Path, default=None, help="write an MP4 of the first episode(s) here")
     ap.add_argument("--video-episodes", type=int, default=1, help="episodes in the video (default 1)")
     ap.add_argument("--video-size", default="480x640", help="HEIGHTxWIDTH of the video (default 480x640)")
+    ap.add_argument("--protocol-gif", type=Path, default=None,
+                    help="Go2: render the standing and walking protocols to PREFIX_stand.gif and PREFIX_walk.gif")
+    ap.add_argument("--gif-size", default="180x240", help="HEIGHTxWIDTH of the GIFs (default 180x240)")
+    ap.add_argument("--gif-every", type=int, default=3, help="GIF frame every this many control steps (default 3)")
+    ap.add_argument("--gif-seconds", type=float, default=6.0, help="standing GIF: seconds of the measured window (default 6)")
     ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     ap.add_argument("--quiet", action="store_true", help="no per-episode lines")
     ap.add_argument("--no-protocols", dest="protocols", action="store_false",
@@ -313,6 +378,14 @@ def parse_args(argv=None):
         args.video_hw = (h, w)
     except (ValueError, AssertionError):
         ap.error(f"--video-size must be HEIGHTxWIDTH, e.g. 480x640 (got {args.video_size!r})")
+    try:
+        h, w = (int(v) for v in args.gif_size.lower().split("x"))
+        assert h > 0 and w > 0
+        args.gif_hw = (h, w)
+    except (ValueError, AssertionError):
+        ap.error(f"--gif-size must be HEIGHTxWIDTH, e.g. 180x240 (got {args.gif_size!r})")
+    if args.gif_every < 1 or not args.gif_seconds > 0:
+        ap.error("--gif-every must be >= 1 and --gif-seconds > 0")
     return args
 
 
@@ -320,7 +393,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         path = resolve_checkpoint(args.checkpoint, args.which)
-        if args.video is not None:
+        if args.video is not None or args.protocol_gif is not None:
             gl = pick_gl_backend()  # before anything imports mujoco
         import torch
 
@@ -366,6 +439,10 @@ def main(argv=None) -> int:
             rows = run_episodes(policy, env, args.episodes, recorder, args.video_episodes if recorder else 0,
                                 args.max_steps, progress)
             protocols = go2_protocols(policy, ckpt, args) if go2 and args.protocols else None
+            if args.protocol_gif is not None:
+                if not go2:
+                    raise EvalError(f"--protocol-gif is for Go2 checkpoints; this one is {ckpt['env_id']!r}")
+                gifs = go2_protocol_gifs(policy, ckpt, args.protocol_gif, args.gif_hw, args.gif_every, args.gif_seconds)
         wall = time.perf_counter() - t0
         if recorder is not None:
             recorder.close()
@@ -392,7 +469,9 @@ def main(argv=None) -> int:
             "energy_mode": ckpt["args"].get("energy", "abs_torque"), "global_step": int(ckpt["global_step"]),
             "episodes": args.episodes, "seed": args.seed, "max_steps": args.max_steps, "confidence": 0.95,
             "n_boot": args.n_boot, "wall_s": round(wall, 3), "metrics": summary,
-            "video": str(args.video) if args.video else None, "protocols": protocols}
+            "video": str(args.video) if args.video else None, "protocols": protocols,
+            "protocol_gifs": ({k: {"path": v[0], "frames": v[1], "fell": v[2], "distance": v[3]} for k, v in gifs.items()}
+                              if args.protocol_gif is not None else None)}
     json_path.write_text(json.dumps(meta, indent=2) + "\n")
 
     print(f"\n{ckpt['script']} on {ckpt['env_id']} at step {int(ckpt['global_step'])}: {args.episodes} deterministic "
@@ -404,6 +483,9 @@ def main(argv=None) -> int:
         from envs.go2_protocols import format_protocols
         print(format_protocols(protocols))
     print(f"wrote {csv_path} and {json_path}" + (f" and {args.video} ({recorder.frames} frames, {gl})" if args.video else ""))
+    if args.protocol_gif is not None:
+        for k, (p, n, fell, dist) in gifs.items():
+            print(f"wrote {p} ({n} frames, {gl}; {'fell' if fell else 'no fall'}, {dist:.2f} m in x)")
     return 0
 
 

@@ -200,15 +200,25 @@ def test_cpu_recipe_tiny_run_evaluates_exports_and_acts(tmp_path):
     assert snaps == ["policy_128.pt", "policy_64.pt"]
     snap = torch.load(os.path.join(d, "checkpoints", "policy_64.pt"), weights_only=False)
     assert snap["global_step"] == 64 and "walk/success" in snap["eval"] and "stand/torque" in snap["eval"]
-    # scripts/evaluate.py runs the protocols on a policy snapshot
-    out = str(tmp_path / "ev")
+    # scripts/evaluate.py runs the protocols on a policy snapshot (and renders them where OpenGL works)
+    out, gif = str(tmp_path / "ev"), tmp_path / "gif" / "pol"
+    gl = subprocess.run([sys.executable, "-c", "import sys; sys.path.insert(0, 'scripts'); import evaluate; "
+                         "print(evaluate.pick_gl_backend())"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    render = gl.returncode == 0
     p = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "evaluate.py"),
                         os.path.join(d, "checkpoints", "policy_64.pt"), "--episodes", "1", "--max-steps", "20",
-                        "--n-boot", "50", "--out", out, "--quiet"], capture_output=True, text=True, cwd=ROOT, timeout=600)
+                        "--n-boot", "50", "--out", out, "--quiet"] + (["--protocol-gif", str(gif), "--gif-size", "48x64"]
+                                                                      if render else []),
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert p.returncode == 0, p.stderr
     res = json.load(open(out + ".json"))
     assert res["global_step"] == 64 and res["protocols"]["walk/success"] in (0.0, 1.0)
     assert "walking" in p.stdout and "standing" in p.stdout
+    if render:
+        from PIL import Image
+        for name in ("stand", "walk"):
+            im = Image.open(f"{gif}_{name}.gif")
+            assert im.size == (64, 48) and im.n_frames == res["protocol_gifs"][name]["frames"] >= 2
     # the exported TorchScript policy acts in the simulator like the checkpoint's policy
     ts = torch.jit.load(os.path.join(d, "export", "policy.pt"))
     pol = P.load_policy(torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=False))
@@ -222,3 +232,17 @@ def test_cpu_recipe_tiny_run_evaluates_exports_and_acts(tmp_path):
         obs, *_ = v.step(act)
     meta = json.load(open(os.path.join(d, "export", "policy.json")))
     assert meta["method"] == "penalty" and meta["global_step"] == 128
+    # scripts/go2_progress.py: one row per evaluation, the logged numbers, compute hours accumulating
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    import go2_progress
+    rows = go2_progress.progress_rows(__import__("pathlib").Path(d))
+    s = scalars(d)
+    assert [r["step"] for r in rows] == [64, 128]
+    for r in rows:
+        assert r["walk_success"] == s[("eval/walk/success", r["step"])]
+        assert r["stand_torque"] == pytest.approx(s[("eval/stand/torque", r["step"])])
+    assert 0 < rows[0]["train_h"] < rows[1]["train_h"]
+    assert rows[1]["train_h"] * 3600 == pytest.approx(sum(s[(t, k)] for t in ("charts/rollout_seconds",
+                                                                              "charts/update_seconds") for k in (64, 128)))
+    assert go2_progress.main([str(tmp_path), "--csv", str(tmp_path / "p.csv")]) == 0
+    assert len(open(tmp_path / "p.csv").read().splitlines()) == 3
