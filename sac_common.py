@@ -133,10 +133,11 @@ class ReplayBuffer:
 
     def sample(self, n: int) -> dict:
         """``n`` uniform rows of the filled part (float64 uniforms: no bias at a million rows),
-        copied into the static batch; returns :attr:`batch` (the same views every call)."""
-        if self._batch.shape[0] != n:
+        copied into the static batch; returns :attr:`batch` (the same dict, and the same views while
+        ``n`` stays the size the buffer was made for)."""
+        if self._batch.shape[0] != n:  # a new size: the same dict gets the new views
             self._batch = torch.zeros(n, self.width, device=self.device)
-            self.batch = self._views(self._batch)
+            self.batch.update(self._views(self._batch))
         idx = (torch.rand(n, dtype=torch.float64, device=self.device) * self.size_t).long()
         self._batch.copy_(self.data[idx.clamp_(max=self.capacity - 1)])
         return self.batch

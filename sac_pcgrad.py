@@ -438,7 +438,7 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     grads = unflatten(L.actor_params, update)
     ok = all_finite(grads)
     adam_apply(L.actor_optimizer, L.actor_params, grads, ok,
-                          None if v_grad is None else unflatten(L.actor_params, v_grad))
+               None if v_grad is None else unflatten(L.actor_params, v_grad))
     if args.autotune:
         alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
         grad_alpha = torch.autograd.grad(alpha_loss, [L.log_alpha])

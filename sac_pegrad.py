@@ -113,6 +113,11 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     energy_grad: Literal["sample", "mean"] = "sample"
     """where the energy critic's gradient reaches the policy: `sample` (the paper: mean and noise scale
     through the reparameterised action) or `mean` (noise scale detached; docs/cpu_fidelity.md)"""
+    energy_action: Literal["sample", "mean"] = "sample"
+    """the action the energy critic is read at in L_E: `sample` (the paper: the sampled action) or `mean`,
+    the deterministic action tanh(mean) that evaluation runs (its gradient reaches the mean only)"""
+    energy_warmup: int = 0
+    """ramp the projected energy step in linearly over this many actor updates (0: full size from the first)"""
     projection: Literal["plain", "adam"] = "plain"
     """`plain` (Algorithm 1) or `adam`: orthogonal to g_R and norm-capped in Adam's preconditioned metric"""
     task_ref: Literal["minibatch", "ema"] = "ema"
@@ -335,7 +340,7 @@ def load_policy(ckpt: dict, device="cpu"):
 
 def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energy_scale, params,
                     energy_loss: str = "paper", energy_units: str = "raw", parts: dict | None = None,
-                    energy_grad: str = "sample"):
+                    energy_grad: str = "sample", energy_action: str = "sample"):
     """Exact flat ``g_R = grad L_R`` and ``g_E = grad L_E`` from one actor forward pass.
 
     One sampled action ``a`` and one ``log pi``. The critics see two detached copies
@@ -356,13 +361,20 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
     ``energy_grad="mean"``: ``c dQ_e/da`` reaches the actor through a copy of ``a`` whose
     noise scale is detached (same value), so the energy critic moves the policy's mean
     action and leaves its exploration noise to L_R's entropy term.
+
+    ``energy_action="mean"``: the energy members read Q_e at the deterministic action
+    ``tanh(mean)`` (what evaluation runs) instead of the sampled one; ``c dQ_e/da`` reaches the
+    actor through it, so through the mean only. The task members and log pi keep the sample.
     """
-    if energy_grad == "mean":
+    if energy_action == "mean":
+        a, logp = actor.sample(n_obs)
+        a_mu = actor.act(n_obs)  # tanh(mean): the evaluated action
+    elif energy_grad == "mean":
         a, logp, a_mu = actor.sample(n_obs, mean_path=True)
     else:
         a, logp = actor.sample(n_obs)
     a_r = a.detach().requires_grad_(True)
-    a_e = a.detach().requires_grad_(True)
+    a_e = (a_mu if energy_action == "mean" else a).detach().requires_grad_(True)
     q = qf(n_obs, torch.stack([a_r, a_r, a_e, a_e]))
     q_r, q_e = torch.min(q[0], q[1]), torch.max(q[2], q[3])
     dq_r, dq_e = torch.autograd.grad(q_r.sum() + q_e.sum(), [a_r, a_e])
@@ -376,7 +388,7 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
     else:
         d_a = torch.stack([-dq_r / b, c * dq_e / b, torch.zeros_like(dq_r)])
         d_logp = torch.stack([torch.zeros_like(ent), torch.zeros_like(ent), ent])
-    if energy_grad == "mean":  # the energy critic's row moves from a to a_mu
+    if energy_grad == "mean" or energy_action == "mean":  # the energy critic's row moves from a to a_mu
         d_mu = torch.zeros_like(d_a)
         d_mu[1], d_a[1] = d_a[1], 0.0
         grads = torch.autograd.grad([a, logp, a_mu], params, grad_outputs=[d_a, d_logp, d_mu], is_grads_batched=True)
@@ -491,17 +503,21 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
     parts = {} if diagnose else None
     # ALGO LOGIC: the two actor gradients, Algorithm 1's projection, the step
     g_r, g_e, loss_r, loss_e, logp = actor_gradients(L.actor, L.qf, n_obs, L.alpha_t, L.energy_scale, L.actor_params,
-                                                     args.energy_loss, args.energy_units, parts, args.energy_grad)
+                                                     args.energy_loss, args.energy_units, parts, args.energy_grad,
+                                                     args.energy_action)
     precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
     ref = task_ref_ema(L, g_r) if args.task_ref == "ema" else None
     update, st = pegrad_project(g_r, g_e, precond, ref, cap_by_task=args.energy_cap == "task")
+    if args.energy_warmup:  # the energy step grows in linearly over the first --energy-warmup actor updates
+        ramp = (L.actor_optimizer.state[L.actor_params[0]]["step"] / args.energy_warmup).clamp(max=1.0)
+        update, st["energy_ramp"] = g_r + ramp * (update - g_r), ramp
     v_grad = g_r if args.second_moment == "task" else None  # what Adam's per-coordinate step size comes from
     if diagnose:
         st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts, v_grad))
     grads = unflatten(L.actor_params, update)
     ok = all_finite(grads)
     adam_apply(L.actor_optimizer, L.actor_params, grads, ok,
-                          None if v_grad is None else unflatten(L.actor_params, v_grad))
+               None if v_grad is None else unflatten(L.actor_params, v_grad))
     if args.autotune:
         alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
         grad_alpha = torch.autograd.grad(alpha_loss, [L.log_alpha])
@@ -517,7 +533,9 @@ def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
 
 def main(args: Args | run_harness.Cli) -> None:
     args, ckpt = run_harness.resume_args(args, SCRIPT)
-    sac_common.validate(args, ("diag_every",))
+    sac_common.validate(args, ("diag_every", "energy_warmup"))
+    if args.energy_action == "mean" and args.energy_grad == "mean":
+        run_harness.fail("--energy-action mean already reads the energy critic through the mean; keep --energy-grad sample")
     run_harness.seed_everything(args.seed, args.torch_deterministic)
     device = run_harness.pick_device(args.cuda)
     env = make_env(args, seed=args.seed)

@@ -28,7 +28,8 @@ Part 1c (``--table``), the CPU speed table: ``sac_lambda.py --lam 0`` and ``sac_
 (default flags) at ``--table-hidden`` widths (default 64, 256) and ``--table-threads`` torch
 threads (default 1, 2), eager and ``--compile``, the scripts' own steps (one critic + one actor
 step per env step, as the loop averages them) on the ``--obs-dim``/``--act-dim`` shapes: ms per
-env step (process CPU time and wall time, the modes interleaved over ``--repeats`` rounds),
+env step (process CPU time, which a shared machine's load disturbs less, and wall time; median of
+``--repeats`` rounds, each mode timed right after its build: dynamo's cache is global),
 updates/s, the compile time (first calls minus steady state), the update's FLOPs
 (``FlopCounterMode``), the GFLOP/s it achieves, and the GFLOP/s this machine's matmuls reach at
 exactly the update's matmul shapes (every mm/bmm/baddbmm/addmm of one step, recorded and
@@ -113,7 +114,7 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
                             cudagraphs=mode == "cudagraphs", cuda=DEVICE.type == "cuda", **extra)
             L = mod.Learner(args, obs_dim, act_dim, DEVICE)
             L.energy_scale.fill_(1.0)
-            rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE)
+            rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE, batch)
             rb.data.normal_()
             rb.data[:, -1] = 0.0  # not terminal
             rb.size, rb.pos = 10_000, 0
@@ -139,7 +140,7 @@ def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
     args = mod.Args(arch=arch, hidden_dim=hidden, batch_size=batch, compile=mode == "compile", cuda=False, **extra)
     L = mod.Learner(args, obs_dim, act_dim, DEVICE)
     L.energy_scale.fill_(1.0)
-    rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE)
+    rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE, batch)
     rb.data.normal_()
     rb.data[:, -1] = 0.0  # not terminal
     rb.size, rb.pos = 10_000, 0
@@ -199,7 +200,7 @@ def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: i
     """Part 1c: the CPU speed table (see the module docstring)."""
     scripts = (("lambda --lam 0", sac_lambda, {"lam": 0.0}), ("pegrad (default)", sac_pegrad, {"diag_every": 0}))
     print(f"\n[cpu table] obs {obs_dim}, act {act_dim}, batch {batch}, --arch mlp; one critic + one actor step "
-          f"per env step; median of {repeats} rounds x {iters} steps, the modes interleaved")
+          f"per env step; median of {repeats} rounds x {iters} steps, each timed right after its build")
     print(f"  {'script':<17}{'hidden':>6}{'thr':>4}{'mode':>9}{'cpu ms':>8}{'wall ms':>8}{'upd/s':>7}{'x eager':>8}"
           f"{'compile s':>10}{'GFLOP':>7}{'GF/s':>6}{'bound':>6}{'of bound':>9}")
     for hidden in hiddens:

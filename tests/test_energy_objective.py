@@ -189,6 +189,64 @@ def test_energy_grad_mean_reaches_the_mean_only(name, energy_loss):
     assert float(out["sample"][1]["energy_critic"][std_part].abs().max()) > 1e-8
 
 
+@pytest.mark.parametrize("energy_loss", ["paper", "critic"])
+def test_energy_action_mean_reads_the_energy_critic_at_the_evaluated_action(energy_loss):
+    """--energy-action mean: g_E is autograd of L_E with Q_e read at tanh(mean) (the action the
+    evaluation runs), log pi still at the sample; g_R is unchanged; the energy critic's part
+    leaves the log-std head alone; and it differs from the sampled action's g_E."""
+    actor, qf = agent(sac_pegrad, "simba")
+    x, params = real_minibatch(), list(actor.parameters())
+    alpha, s = 0.2, 3.7
+    out = {}
+    for mode in ("sample", "mean"):
+        torch.manual_seed(1)
+        parts = {}
+        out[mode] = sac_pegrad.actor_gradients(actor, qf, x, alpha, s, params, energy_loss, "raw", parts,
+                                               energy_action=mode), parts
+    torch.manual_seed(1)
+    a, logp = actor.sample(x)
+    q_e = qf(x, torch.stack([actor.act(x)] * 4))
+    l_e = s * torch.max(q_e[2], q_e[3]).mean() + (alpha * logp.mean() if energy_loss == "paper" else 0.0)
+    (g_r, g_e, _, loss_e, _), parts = out["mean"]
+    torch.testing.assert_close(g_e, flat_grad(l_e, params), rtol=1e-10, atol=1e-12)
+    assert float(loss_e) == pytest.approx(float(l_e))
+    torch.testing.assert_close(g_r, out["sample"][0][0], rtol=1e-12, atol=1e-14)
+    idx = {id(p): i for i, p in enumerate(params)}
+    start = sum(p.numel() for p in params[:idx[id(next(actor.log_std.parameters()))]])
+    std_part = slice(start, start + sum(p.numel() for p in actor.log_std.parameters()))
+    assert float(parts["energy_critic"][std_part].abs().max()) == 0.0
+    assert float((g_e - out["sample"][0][1]).norm()) > 1e-6 * float(g_e.norm())
+
+
+def test_energy_warmup_ramps_the_energy_step_in(monkeypatch):
+    """--energy-warmup W: the k-th actor update (k = 0, 1, ...) hands Adam g_R + min(1, k / W) g_E_perp,
+    the projection's own update scaled back towards g_R; g_R itself is untouched."""
+    from tests.test_sac_compile import built
+
+    seen = []
+    real = sac_optim.adam_apply
+
+    def spy(opt, params, grads, ok, v_grads=None):
+        if params is L.actor_params:
+            seen.append(torch.cat([x.reshape(-1) for x in grads]).clone())
+        return real(opt, params, grads, ok, v_grads)
+
+    monkeypatch.setattr(sac_pegrad, "adam_apply", spy)
+    args, L, rb, stats = built(sac_pegrad, "mlp", True, energy_warmup=4, task_ref="minibatch")
+    for k in range(6):
+        batch = rb.sample(args.batch_size)
+        torch.manual_seed(10 + k)
+        g_r, g_e, *_ = sac_pegrad.actor_gradients(L.actor, L.qf, sac_pegrad.normalize(batch["obs"], stats),
+                                                  L.alpha_t, L.energy_scale, L.actor_params)
+        full = sac_pegrad.pegrad_project(g_r, g_e, cap_by_task=True)[0]
+        torch.manual_seed(10 + k)
+        out = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
+        ramp = min(1.0, k / 4)
+        assert float(out["pegrad/energy_ramp"]) == pytest.approx(ramp)
+        torch.testing.assert_close(seen[-1], g_r + ramp * (full - g_r), rtol=1e-5, atol=1e-7)
+    assert float((seen[0] - seen[-1]).norm()) > 0
+
+
 def test_second_moment_task_keeps_the_task_step():
     """--second-moment task: Adam's v comes from g_R alone, so after many updates g_R + g_E_perp
     the task step is the one an optimiser fed g_R alone would take; with the default (v from the

@@ -21,7 +21,7 @@ def built(module, arch, autotune, obs_dim=7, act_dim=3, n=200, **extra):
     torch.manual_seed(0)
     args = module.Args(arch=arch, hidden_dim=32, batch_size=16, autotune=autotune, cuda=False, **extra)
     L = module.Learner(args, obs_dim, act_dim, "cpu")
-    rb = sac_common.ReplayBuffer(4 * n, obs_dim, act_dim, "cpu")
+    rb = sac_common.ReplayBuffer(4 * n, obs_dim, act_dim, "cpu", args.batch_size)
     rng = np.random.default_rng(0)
     norm = sac_common.ObsNormalizer(obs_dim)
     for _ in range(n):
@@ -61,6 +61,8 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     extra = ({"projection": "adam"} if arch == "simba" else {"energy_grad": "mean"}) if name != "sac_lambda" else {}
     if name == "sac_pegrad" and arch == "mlp":
         extra["task_ref"] = "minibatch"  # the paper's reference direction (the default is ema)
+    if name == "sac_pegrad" and arch == "simba":  # the evaluated-action energy path and the ramp trace too
+        extra.update(energy_action="mean", energy_warmup=3)
     if name == "sac_pegrad" and arch == "simba":  # the task cap and the g_R-only second moment trace too
         extra.update(energy_cap="task", second_moment="task")
     if name == "sac_pcgrad" and arch == "mlp":
@@ -179,7 +181,9 @@ def test_device_normaliser_and_buffer_match_the_numpy_ones():
     rb2 = sac_common.ReplayBuffer(8, 4, 2, "cpu")
     rb2.load_state_dict(d)
     assert torch.equal(rb2.data, rb.data) and float(rb2.size_t) == 8.0
+    held = rb.batch  # what an update holds on to: the same dict, refilled by every sample
     batch = rb.sample(1000)
+    assert batch is held and held["obs"].shape == (1000, 4)
     assert set(batch["rew"].tolist()) == {3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0}  # only filled rows, all of them
     torch.testing.assert_close(batch["energy"], 2 * batch["rew"])
 
