@@ -102,30 +102,12 @@ def script_updates(mod, args, L, rb, stats):
 def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: int, iters: int, repeats: int,
                     modes) -> dict:
     """ms per env step (critic step + actor step, as the scripts' ``main`` wraps them) per script and mode."""
-    import sac_common
-
     out = {}
     for name, mod, extra in (("lambda", sac_lambda, {"lam": 0.01}), ("PCGrad+", sac_pcgrad, {}),
                              ("PEGrad", sac_pegrad, {"diag_every": 0})):
         for mode in modes:
             torch._dynamo.reset()
-            torch.manual_seed(0)
-            args = mod.Args(arch=arch, hidden_dim=hidden, batch_size=batch, compile=mode != "eager",
-                            cudagraphs=mode == "cudagraphs", cuda=DEVICE.type == "cuda", **extra)
-            L = mod.Learner(args, obs_dim, act_dim, DEVICE)
-            L.energy_scale.fill_(1.0)
-            rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE, batch)
-            rb.data.normal_()
-            rb.data[:, -1] = 0.0  # not terminal
-            rb.size, rb.pos = 10_000, 0
-            rb.size_t.fill_(10_000.0)
-            norm = sac_common.ObsNormalizer(obs_dim, device=DEVICE)
-            critic, actor = script_updates(mod, args, L, rb, norm.torch_stats())
-
-            def one():
-                critic()
-                actor()
-
+            one = _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode)
             for _ in range(5):  # warm-up: compiles, captures
                 one()
             out[(name, mode)] = float(np.median([timeit(one, iters) for _ in range(repeats)]))
@@ -133,11 +115,13 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
 
 
 def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
-    """The script's two steps (as its ``main`` wraps them) on a filled random buffer."""
+    """One env step's updates of the script (a critic step, an actor step, as its ``main`` wraps
+    them for ``mode``: eager, compile or cudagraphs) on a filled buffer of random rows."""
     import sac_common
 
     torch.manual_seed(0)
-    args = mod.Args(arch=arch, hidden_dim=hidden, batch_size=batch, compile=mode == "compile", cuda=False, **extra)
+    args = mod.Args(arch=arch, hidden_dim=hidden, batch_size=batch, compile=mode != "eager",
+                    cudagraphs=mode == "cudagraphs", cuda=DEVICE.type == "cuda", **extra)
     L = mod.Learner(args, obs_dim, act_dim, DEVICE)
     L.energy_scale.fill_(1.0)
     rb = sac_common.ReplayBuffer(10_000, obs_dim, act_dim, DEVICE, batch)
