@@ -474,13 +474,14 @@ def main(args: Args | run_harness.Cli) -> None:
 
     # the updates read the normaliser's statistics and the sampled batch, tensors both rewritten in place
     stats, data = obs_rms.torch_stats(), rb.batch
+    policy = lambda o: L.actor.sample(normalize(o.unsqueeze(0), stats))[0][0]  # noqa: E731  (acting)
     critic_update = lambda: update_critics(L, data, stats)  # noqa: E731
     actor_update = lambda: update_actor(L, data, stats, diagnose=False)  # noqa: E731
     actor_update_diag = lambda: update_actor(L, data, stats, diagnose=True)  # noqa: E731
-    if args.compile:  # each update one graph: losses, gradients, projection, Adam
+    if args.compile:  # each update one graph (losses, gradients, projection, Adam), and acting
         torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
-        critic_update, actor_update, actor_update_diag = (
-            torch.compile(f, fullgraph=True) for f in (critic_update, actor_update, actor_update_diag))
+        policy, critic_update, actor_update, actor_update_diag = (
+            torch.compile(f, fullgraph=True) for f in (policy, critic_update, actor_update, actor_update_diag))
     if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
         critic_update, actor_update, actor_update_diag = (
             sac_common.CudaGraphStep(f) for f in (critic_update, actor_update, actor_update_diag))
@@ -496,7 +497,7 @@ def main(args: Args | run_harness.Cli) -> None:
             action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         else:
             with torch.no_grad():
-                action = L.actor.sample(normalize(obs_t.unsqueeze(0), stats))[0][0].cpu().numpy()
+                action = policy(obs_t).cpu().numpy()
         next_obs, reward, terminated, truncated, info = env.step(action)
         s["physics_resets"] += int(bool(info.get("physics_unstable", False)))
         if "episode" in info:
