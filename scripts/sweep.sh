@@ -47,6 +47,8 @@
 # ppo-M -> ppo_pegrad_go2.py --method M (PPO runs pair with go2-* tasks only, SAC runs with any).
 # base is the paper's Base: lambda 0, and on the h1-* tasks --small-control (HumanoidBench's own
 # control term stays in the reward); base_args (config) adds further args to the base runs.
+# Each run gets OMP_NUM_THREADS = (cores / --jobs), at least 1, unless OMP_NUM_THREADS is set
+# (a Slurm task: its --cpus-per-task).
 # Exit status: 0 when every run finished (or was skipped), 1 when a run failed, 2 on bad usage.
 set -uo pipefail
 shopt -s extglob
@@ -299,8 +301,20 @@ exec_run() {
   mkdir -p "$(dirname "$dir")"
   { echo "# $(date -u +%FT%TZ) sweep.sh: $state on $(hostname -s)${SLURM_JOB_ID:+ (slurm job $SLURM_JOB_ID, restart ${SLURM_RESTART_COUNT:-0})}"
     printf '# %s\n' "$(printf '%q ' "${CMD[@]}")"; } >>"$dir.log"
-  if [[ "$how" == exec ]]; then exec "${CMD[@]}" >>"$dir.log" 2>&1 </dev/null; fi
-  "${CMD[@]}" >>"$dir.log" 2>&1 </dev/null
+  if [[ "$how" == exec ]]; then  # a Slurm array task: its own allocation's cores
+    export OMP_NUM_THREADS="${OMP_NUM_THREADS:-${SLURM_CPUS_PER_TASK:-1}}" MKL_NUM_THREADS="${OMP_NUM_THREADS:-${SLURM_CPUS_PER_TASK:-1}}"
+    exec "${CMD[@]}" >>"$dir.log" 2>&1 </dev/null
+  fi
+  OMP_NUM_THREADS="$(run_threads)" MKL_NUM_THREADS="$(run_threads)" "${CMD[@]}" >>"$dir.log" 2>&1 </dev/null
+}
+
+# run_threads: the torch/OpenMP threads of one run: $OMP_NUM_THREADS where set, else the cores
+# shared out among the --jobs parallel runs (at least 1). torch's own default, every core in
+# each process, oversubscribes the machine when runs share it: on the 2-core build machine under
+# load, two threads per run made the SAC update 10-20x slower than one (scripts/bench_update.py --table).
+run_threads() {
+  if [[ -n "${OMP_NUM_THREADS:-}" ]]; then echo "$OMP_NUM_THREADS"; return; fi
+  local n; n=$(( $(nproc 2>/dev/null || echo 1) / JOBS )); echo $(( n > 0 ? n : 1 ))
 }
 
 # ----------------------------------------------------------------------------- modes

@@ -228,7 +228,8 @@ mode = "resume" if "--resume" in argv else "start"
 os.makedirs(os.path.join(run_dir, "checkpoints"), exist_ok=True)
 with open(os.path.join(run_dir, "calls.jsonl"), "a") as f:
     f.write(json.dumps({"mode": mode, "argv": argv, "t0": time.time(), "pid": os.getpid(),
-                        "restart": os.environ.get("SLURM_RESTART_COUNT")}) + "\n")
+                        "restart": os.environ.get("SLURM_RESTART_COUNT"),
+                        "threads": os.environ.get("OMP_NUM_THREADS")}) + "\n")
 if mode == "start":
     with open(os.path.join(run_dir, "checkpoints", "last.pt.tmp"), "w") as f:
         f.write("step 1")
@@ -285,6 +286,20 @@ def test_sweep_local_pool_bounds_parallelism_skips_done_and_resumes(tmp_path, co
     p = sh([*base, "--jobs", "2"], env=env)
     assert "0 run(s) executed, 4 skipped (DONE), 0 failed" in p.stdout
     assert all(len(calls(d)) == 2 for d in dirs)
+
+
+@pytest.mark.parametrize("jobs, given, want", [(1, None, None), (2, None, None), (64, None, 1), (2, "3", 3)])
+def test_sweep_shares_the_cores_among_parallel_runs(tmp_path, contract_scripts, jobs, given, want):
+    """Each run's OMP_NUM_THREADS is the cores shared out among --jobs (at least 1), unless it is set."""
+    cores = int(subprocess.run(["nproc"], capture_output=True, text=True).stdout)
+    want = want or max(1, cores // jobs)
+    env = {k: v for k, v in ENV.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    if given:
+        env["OMP_NUM_THREADS"] = given
+    root = tmp_path / "sw"
+    sh(["bash", SWEEP, "--tasks", "cartpole-balance", "--methods", "pegrad", "--seeds", "1", "--root", root,
+        "--python", PY, "--script-dir", contract_scripts, "--jobs", str(jobs)], env=env)
+    assert calls(root / "cartpole-balance" / "pegrad" / "seed1")[0]["threads"] == str(want)
 
 
 def test_sweep_extends_finished_runs_to_a_larger_budget(tmp_path, contract_scripts):
