@@ -157,8 +157,8 @@ class ReplayBuffer:
         self.size_t.fill_(float(self.size))
 
 
-def normalize(x: torch.Tensor, stats):
-    return x if stats is None else (x - stats[0]) * stats[1]
+def normalize(x: torch.Tensor, obs_stats):
+    return x if obs_stats is None else (x - obs_stats[0]) * obs_stats[1]
 
 
 def log_episode(writer, progress, info: dict, step: int) -> None:
@@ -179,17 +179,17 @@ def load_policy(ckpt: dict, args_cls, actor_cls, device="cpu"):
     actor.eval()
     norm = ObsNormalizer(ckpt["obs_dim"], device=device)
     norm.load_state_dict(ckpt["obs_rms"])
-    stats = norm.torch_stats()
+    obs_stats = norm.torch_stats()
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(np.asarray(obs, np.float32), device=device).reshape(-1, ckpt["obs_dim"])
-        return actor.act(normalize(x, stats)).cpu().numpy()
+        return actor.act(normalize(x, obs_stats)).cpu().numpy()
 
     return policy
 
 
-def evaluate(actor, stats, args, device, make_env, qf=None, energy_scale=None) -> dict:
+def evaluate(actor, obs_stats, args, device, make_env, qf=None, energy_scale=None) -> dict:
     """Deterministic policy over ``eval_episodes`` episodes with fixed seeds (same starts every time).
 
     The episodes run in lockstep, one env each (episode ``k`` from ``reset(seed=seed + 100_000
@@ -209,7 +209,7 @@ def evaluate(actor, stats, args, device, make_env, qf=None, energy_scale=None) -
     ep_info, terms, live = [None] * n, [False] * n, list(range(n))
     while live:
         with torch.no_grad():
-            x = normalize(torch.as_tensor(np.stack([obs[k] for k in live]), device=device), stats)
+            x = normalize(torch.as_tensor(np.stack([obs[k] for k in live]), device=device), obs_stats)
             a = actor.act(x)
         a_np = a.cpu().numpy()
         still = []
@@ -288,17 +288,18 @@ class CudaGraphStep:
         return self.out
 
 
-def log_scalars(writer, step: int, logs: dict, diag: dict, L, s: dict, sps: int) -> None:
+def log_scalars(writer, step: int, logs: dict, diag: dict, agent, run_state: dict, sps: int) -> None:
     """The log-interval scalars: the latest losses, the projection's diagnostics averaged since the
     last interval, alpha, the energy scale, the fault counters and SPS."""
-    s["skipped_updates"] = int(L.skipped)  # the device counter (one sync per log interval)
+    run_state["skipped_updates"] = int(agent.skipped)  # the device counter (one sync per log interval)
     for k, v in logs.items():
         writer.add_scalar(k, float(v), step)
     for k, vs in diag.items():
         writer.add_scalar(k, float(torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in vs]).mean()), step)
     diag.clear()
-    for tag, v in (("losses/alpha", L.alpha()), ("losses/energy_scale", s["energy_scale"]),
-                   ("losses/skipped_updates", s["skipped_updates"]), ("charts/physics_resets", s["physics_resets"]),
+    for tag, v in (("losses/alpha", agent.alpha()), ("losses/energy_scale", run_state["energy_scale"]),
+                   ("losses/skipped_updates", run_state["skipped_updates"]),
+                   ("charts/physics_resets", run_state["physics_resets"]),
                    ("charts/SPS", sps)):
         writer.add_scalar(tag, v, step)
 
@@ -350,43 +351,49 @@ def make_progress(args, start: int, device):
                                 "100000` for a quick look" if slow else "")
 
 
-def save_checkpoint(path: str, full: bool, script: str, args, s: dict, L, obs_rms, rb, rng, env, obs) -> None:
+def save_checkpoint(path: str, full: bool, script: str, args, run_state: dict, agent, obs_rms, rb, rng, env,
+                    obs) -> None:
     """``best.pt`` (``full=False``: the policy) or ``last.pt`` (everything an exact resume needs)."""
     import envs
 
-    s["skipped_updates"] = int(L.skipped)
-    c = {"script": script, "args": dataclasses.asdict(args), **s, "env_id": args.env, "env_options": env_options(args),
-         "obs_dim": obs_rms.mean.size, "act_dim": env.action_space.shape[0], "actor": L.actor.state_dict(),
+    run_state["skipped_updates"] = int(agent.skipped)
+    c = {"script": script, "args": dataclasses.asdict(args), **run_state, "env_id": args.env,
+         "env_options": env_options(args),
+         "obs_dim": obs_rms.mean.size, "act_dim": env.action_space.shape[0], "actor": agent.actor.state_dict(),
          "obs_rms": obs_rms.state_dict()}
     if full:
-        c.update(L.state_dict(), resumable=True, buffer=rb.state_dict() if args.checkpoint_buffer else None,
-                 rng=run_harness.rng_state(L.device, warmup=rng), env_state=envs.env_state(env), obs=obs)
+        c.update(agent.state_dict(), resumable=True, buffer=rb.state_dict() if args.checkpoint_buffer else None,
+                 rng=run_harness.rng_state(agent.device, warmup=rng), env_state=envs.env_state(env), obs=obs)
     run_harness.save_atomic(c, path)
 
 
-def evaluate_and_checkpoint(script: str, args, s: dict, L, obs_rms, rb, rng, env, obs, writer, progress) -> None:
+def evaluate_and_checkpoint(script: str, args, run_state: dict, agent, obs_rms, rb, rng, env, obs, writer,
+                            progress) -> None:
     """After env step ``s["global_step"]``: the evaluation every ``--eval-every`` steps and at the end
     (a new best return writes ``checkpoints/best.pt``), and ``checkpoints/last.pt`` (everything a
     resume needs) every ``--checkpoint-every`` steps and at the end."""
-    step, last = s["global_step"], s["global_step"] == args.total_timesteps
+    step, last = run_state["global_step"], run_state["global_step"] == args.total_timesteps
     where = os.path.join(args.run_dir, "checkpoints")
     if (args.eval_every and step % args.eval_every == 0) or last:
-        ev = evaluate(L.actor, obs_rms.torch_stats(), args, L.device, make_env, L.qf, s["energy_scale"])
+        ev = evaluate(agent.actor, obs_rms.torch_stats(), args, agent.device, make_env, agent.qf,
+                      run_state["energy_scale"])
         for k, v in ev.items():
             writer.add_scalar(f"eval/{k}", v, step)
         progress.write(f"eval step={step} return={ev['return']:.2f} energy/step={ev['energy_per_step']:.3f}")
-        if ev["return"] > s["best_eval"]:
-            s["best_eval"] = ev["return"]
-            save_checkpoint(os.path.join(where, "best.pt"), False, script, args, s, L, obs_rms, rb, rng, env, obs)
+        if ev["return"] > run_state["best_eval"]:
+            run_state["best_eval"] = ev["return"]
+            save_checkpoint(os.path.join(where, "best.pt"), False, script, args, run_state, agent, obs_rms, rb, rng,
+                            env, obs)
     if (args.checkpoint_every and step % args.checkpoint_every == 0) or last:
-        save_checkpoint(os.path.join(where, "last.pt"), True, script, args, s, L, obs_rms, rb, rng, env, obs)
+        save_checkpoint(os.path.join(where, "last.pt"), True, script, args, run_state, agent, obs_rms, rb, rng, env,
+                        obs)
 
 
-def restore(ckpt: dict, L, obs_rms, rb, rng, env, s: dict):
+def restore(ckpt: dict, agent, obs_rms, rb, rng, env, run_state: dict):
     """Put a fresh run's pieces into the state of ``ckpt`` (a full ``last.pt``); returns (env, obs, s)."""
     import envs
 
-    L.load_state_dict(ckpt)
+    agent.load_state_dict(ckpt)
     obs_rms.load_state_dict(ckpt["obs_rms"])
     if ckpt.get("buffer") is None:
         print("warning: checkpoint has no replay buffer (--no-checkpoint-buffer); resume is not exact")
@@ -394,7 +401,7 @@ def restore(ckpt: dict, L, obs_rms, rb, rng, env, s: dict):
         rb.load_state_dict(ckpt["buffer"])
     st = ckpt["rng"] if "py_random" not in ckpt else run_harness.legacy_rng_state(  # written before run_harness
         ckpt, "py_random", "np_random", "torch_rng", "cuda_rng", warmup="rng")
-    run_harness.set_rng_state(st, L.device, warmup=rng)
-    s = {k: ckpt.get(k, v) for k, v in s.items()}
-    L.skipped.fill_(s["skipped_updates"])
-    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], s
+    run_harness.set_rng_state(st, agent.device, warmup=rng)
+    run_state = {k: ckpt.get(k, v) for k, v in run_state.items()}
+    agent.skipped.fill_(run_state["skipped_updates"])
+    return envs.restore_env(env, ckpt["env_state"]), ckpt["obs"], run_state

@@ -165,13 +165,13 @@ def pcgrad_project(g_r: torch.Tensor, g_e: torch.Tensor, precond: torch.Tensor |
     coef = torch.where(conflict, m_re / m_rr.clamp_min(eps), torch.zeros_like(m_re))
     update = e.add_(r).addcmul_(r, -coef)  # g_R + g_E - coef g_R, in place
     n_r, n_e = rr.sqrt(), ee.sqrt()
-    stats = {
+    proj_stats = {
         "cos": re / (n_r * n_e).clamp_min(eps),
         "conflict": conflict.double(),
         "norm_gr": n_r,
         "norm_ge": n_e,
     }
-    return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in stats.items()}
+    return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in proj_stats.items()}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -271,13 +271,13 @@ class Actor(nn.Module):
         """``(a, log pi)``; with ``mean_path`` also ``a`` again, its gradient through the mean only."""
         mean, log_std = self(obs)
         std = log_std.exp()
-        eps = torch.randn_like(mean)
-        x = mean + std * eps
+        noise = torch.randn_like(mean)
+        x = mean + std * noise
         y = torch.tanh(x)
         log_prob = (-0.5 * ((x - mean) / std).pow(2) - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
         log_prob = log_prob - torch.log(1 - y.pow(2) + 1e-6).sum(-1)
         if mean_path:  # the same value as y; std detached, so no gradient reaches the noise scale
-            return y, log_prob, torch.tanh(mean + std.detach() * eps)
+            return y, log_prob, torch.tanh(mean + std.detach() * noise)
         return y, log_prob
 
     def act(self, obs):
@@ -400,53 +400,53 @@ class Learner:
             adam_init(o)
 
 
-def update_critics(L: Learner, data: dict, stats) -> dict:
+def update_critics(agent: Learner, data: dict, obs_stats) -> dict:
     """One TD step of the four critics on the batch; returns the logged values."""
-    args, alpha, energy_scale = L.args, L.alpha_t, L.energy_scale
-    n_obs, n_next = normalize(data["obs"], stats), normalize(data["next_obs"], stats)
+    args, alpha, energy_scale = agent.args, agent.alpha_t, agent.energy_scale
+    n_obs, n_next = normalize(data["obs"], obs_stats), normalize(data["next_obs"], obs_stats)
     with torch.no_grad():
-        next_a, next_logp = L.actor.sample(n_next)
-        qt = L.qf_target(n_next, next_a)
+        next_a, next_logp = agent.actor.sample(n_next)
+        qt = agent.qf_target(n_next, next_a)
         not_done = 1.0 - data["term"]
         target_r = data["rew"] + args.gamma * not_done * (torch.min(qt[0], qt[1]) - alpha * next_logp)
         target_e = data["energy"] / energy_scale + args.gamma * not_done * torch.max(qt[2], qt[3])
         targets = torch.stack([target_r, target_r, target_e, target_e])
-    q = L.qf(n_obs, data["act"])
+    q = agent.qf(n_obs, data["act"])
     per_member = ((q - targets) ** 2).mean(1)
     loss = per_member.sum()
-    grads = torch.autograd.grad(loss, L.q_params)
+    grads = torch.autograd.grad(loss, agent.q_params)
     ok = all_finite(grads, loss)  # a NaN/inf loss or gradient skips the step (no host sync)
-    adam_apply(L.q_optimizer, L.q_params, grads, ok)
-    L.skipped.add_((~ok).long())
+    adam_apply(agent.q_optimizer, agent.q_params, grads, ok)
+    agent.skipped.add_((~ok).long())
     q_vals = q.detach().mean(1)
     return {**{f"losses/{n}": per_member[i].detach() for i, n in enumerate(("qf1_loss", "qf2_loss", "qfe1_loss", "qfe2_loss"))},
             "losses/qf_r_values": q_vals[:2].mean(), "losses/qf_e_values": energy_scale * q_vals[2:].mean()}
 
 
-def update_actor(L: Learner, data: dict, stats, diagnose: bool) -> dict:
+def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     """PCGrad+: g_R and g_E from one forward pass, projected on conflict, summed, handed to Adam; then alpha."""
-    args, n_obs = L.args, normalize(data["obs"], stats)
+    args, n_obs = agent.args, normalize(data["obs"], obs_stats)
     parts = {} if diagnose else None
     # ALGO LOGIC: the two actor gradients, PCGrad+'s projection on conflict, the sum, the step
-    g_r, g_e, loss_r, loss_e, logp = actor_gradients(L.actor, L.qf, n_obs, L.alpha_t, L.energy_scale, L.actor_params,
-                                                     args.energy_loss, args.energy_units, parts, args.energy_grad)
-    precond = adam_precond(L.actor_optimizer, L.actor_params, g_r) if args.projection == "adam" else None
+    g_r, g_e, loss_r, loss_e, logp = actor_gradients(agent.actor, agent.qf, n_obs, agent.alpha_t, agent.energy_scale,
+                                                     agent.actor_params, args.energy_loss, args.energy_units, parts, args.energy_grad)
+    precond = adam_precond(agent.actor_optimizer, agent.actor_params, g_r) if args.projection == "adam" else None
     update, st = pcgrad_project(g_r, g_e, precond)
     v_grad = g_r if args.second_moment == "task" else None  # what Adam's per-coordinate step size comes from
     if diagnose:
-        st.update(step_diagnostics(L.actor_optimizer, L.actor_params, g_r, g_e, update, parts, v_grad))
-    grads = unflatten(L.actor_params, update)
+        st.update(step_diagnostics(agent.actor_optimizer, agent.actor_params, g_r, g_e, update, parts, v_grad))
+    grads = unflatten(agent.actor_params, update)
     ok = all_finite(grads)
-    adam_apply(L.actor_optimizer, L.actor_params, grads, ok,
-               None if v_grad is None else unflatten(L.actor_params, v_grad))
+    adam_apply(agent.actor_optimizer, agent.actor_params, grads, ok,
+               None if v_grad is None else unflatten(agent.actor_params, v_grad))
     if args.autotune:
-        alpha_loss = (-L.log_alpha.exp() * (logp + L.target_entropy)).mean()
-        grad_alpha = torch.autograd.grad(alpha_loss, [L.log_alpha])
+        alpha_loss = (-agent.log_alpha.exp() * (logp + agent.target_entropy)).mean()
+        grad_alpha = torch.autograd.grad(alpha_loss, [agent.log_alpha])
         ok_alpha = all_finite(grad_alpha, alpha_loss)
-        adam_apply(L.a_optimizer, [L.log_alpha], grad_alpha, ok_alpha)
+        adam_apply(agent.a_optimizer, [agent.log_alpha], grad_alpha, ok_alpha)
         ok = ok & ok_alpha
-        L.refresh_alpha()
-    L.skipped.add_((~ok).long())
+        agent.refresh_alpha()
+    agent.skipped.add_((~ok).long())
     tags = {"conflict": "conflict_frac", "cos": "cos_gr_ge"}
     return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e,
             **{f"pcgrad/{tags.get(k, k)}": v for k, v in st.items()}}
@@ -459,25 +459,26 @@ def main(args: Args | run_harness.Cli) -> None:
     device = run_harness.pick_device(args.cuda)
     env = make_env(args, seed=args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    L = Learner(args, obs_dim, act_dim, device)
+    agent = Learner(args, obs_dim, act_dim, device)
     obs_rms = ObsNormalizer(obs_dim, args.obs_norm, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.batch_size)  # memory touched as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
-    s = {"global_step": 0, "energy_scale": None, "best_eval": -np.inf, "skipped_updates": 0, "physics_resets": 0}
+    run_state = {"global_step": 0, "energy_scale": None, "best_eval": -np.inf, "skipped_updates": 0,
+                 "physics_resets": 0}
     obs, _ = env.reset(seed=args.seed)
     if ckpt is not None:
-        env, obs, s = sac_common.restore(ckpt, L, obs_rms, rb, rng, env, s)
-        L.energy_scale.fill_(s["energy_scale"] or 1.0)
+        env, obs, run_state = sac_common.restore(ckpt, agent, obs_rms, rb, rng, env, run_state)
+        agent.energy_scale.fill_(run_state["energy_scale"] or 1.0)
     writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
-                                  s["global_step"], ckpt is not None, device)
-    progress = sac_common.make_progress(args, s["global_step"], device)
+                                  run_state["global_step"], ckpt is not None, device)
+    progress = sac_common.make_progress(args, run_state["global_step"], device)
 
     # the updates read the normaliser's statistics and the sampled batch, tensors both rewritten in place
-    stats, data = obs_rms.torch_stats(), rb.batch
-    policy = lambda o: L.actor.sample(normalize(o.unsqueeze(0), stats))[0][0]  # noqa: E731  (acting)
-    critic_update = lambda: update_critics(L, data, stats)  # noqa: E731
-    actor_update = lambda: update_actor(L, data, stats, diagnose=False)  # noqa: E731
-    actor_update_diag = lambda: update_actor(L, data, stats, diagnose=True)  # noqa: E731
+    obs_stats, data = obs_rms.torch_stats(), rb.batch
+    policy = lambda o: agent.actor.sample(normalize(o.unsqueeze(0), obs_stats))[0][0]  # noqa: E731  (acting)
+    critic_update = lambda: update_critics(agent, data, obs_stats)  # noqa: E731
+    actor_update = lambda: update_actor(agent, data, obs_stats, diagnose=False)  # noqa: E731
+    actor_update_diag = lambda: update_actor(agent, data, obs_stats, diagnose=True)  # noqa: E731
     if args.compile:  # each update one graph (losses, gradients, projection, Adam), and acting
         torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
         policy, critic_update, actor_update, actor_update_diag = (
@@ -487,9 +488,9 @@ def main(args: Args | run_harness.Cli) -> None:
             sac_common.CudaGraphStep(f) for f in (critic_update, actor_update, actor_update_diag))
 
     start_time, logs, diag = time.time(), {}, {}
-    if s["global_step"] >= args.learning_starts:
+    if run_state["global_step"] >= args.learning_starts:
         progress.mark("learning")
-    for global_step in range(s["global_step"], args.total_timesteps):
+    for global_step in range(run_state["global_step"], args.total_timesteps):
         # ALGO LOGIC: act (uniform random actions during the warm-up), step the env, store the transition
         obs_t = torch.as_tensor(np.asarray(obs, np.float32), device=device)
         obs_rms.update(obs_t)
@@ -499,7 +500,7 @@ def main(args: Args | run_harness.Cli) -> None:
             with torch.no_grad():
                 action = policy(obs_t).cpu().numpy()
         next_obs, reward, terminated, truncated, info = env.step(action)
-        s["physics_resets"] += int(bool(info.get("physics_unstable", False)))
+        run_state["physics_resets"] += int(bool(info.get("physics_unstable", False)))
         if "episode" in info:
             sac_common.log_episode(writer, progress, info, global_step)
         rb.add(obs, next_obs, action, reward, info["energy"], float(terminated))
@@ -507,9 +508,9 @@ def main(args: Args | run_harness.Cli) -> None:
 
         # ALGO LOGIC: a critic update every env step, delayed actor updates, target networks
         if global_step >= args.learning_starts:
-            if s["energy_scale"] is None:  # s, fixed once: the warm-up's mean energy per step
-                s["energy_scale"] = max(float(rb.column("energy")[:rb.size].mean()), 1e-6)
-                L.energy_scale.fill_(s["energy_scale"])
+            if run_state["energy_scale"] is None:  # s, fixed once: the warm-up's mean energy per step
+                run_state["energy_scale"] = max(float(rb.column("energy")[:rb.size].mean()), 1e-6)
+                agent.energy_scale.fill_(run_state["energy_scale"])
                 progress.mark("learning")
             rb.sample(args.batch_size)  # into `data`
             logs.update(critic_update())
@@ -523,14 +524,14 @@ def main(args: Args | run_harness.Cli) -> None:
                             logs[k] = v
             if global_step % args.target_network_frequency == 0:
                 with torch.no_grad():
-                    torch._foreach_lerp_(L.target_params, L.q_params, args.tau)
+                    torch._foreach_lerp_(agent.target_params, agent.q_params, args.tau)
             if global_step % args.log_every == 0:
                 sps = int((global_step + 1 - progress.start) / (time.time() - start_time))
-                log_scalars(writer, global_step, logs, diag, L, s, sps)
+                log_scalars(writer, global_step, logs, diag, agent, run_state, sps)
 
-        s["global_step"] = global_step + 1
-        progress.update(s["global_step"])
-        sac_common.evaluate_and_checkpoint(SCRIPT, args, s, L, obs_rms, rb, rng, env, obs, writer, progress)
+        run_state["global_step"] = global_step + 1
+        progress.update(run_state["global_step"])
+        sac_common.evaluate_and_checkpoint(SCRIPT, args, run_state, agent, obs_rms, rb, rng, env, obs, writer, progress)
 
     env.close()
     progress.close()
