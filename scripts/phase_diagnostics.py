@@ -97,7 +97,9 @@ def default_phases(runs: list[plot.Run]) -> list[float]:
 
 
 def _fmt(x: float) -> str:
-    return "–" if x is None or not math.isfinite(x) else f"{x:.3g}"
+    if x is None or not math.isfinite(x):
+        return "–"
+    return f"{x:.0f}" if 999.5 <= abs(x) < 1e6 else f"{x:.3g}"  # 1646, not 1.65e+03
 
 
 def _k(x: float) -> str:

@@ -204,6 +204,8 @@ def test_phase_diagnostics_on_crafted_runs(tmp_path):
     assert runs == ["| cheetah-run | Base | 1 | 300 | 60 | 1 | no |",
                     "| cheetah-run | PEGrad | 1 | 300 | 30 | 1 | no |",
                     "| cheetah-run | PEGrad | 2 | 300 | 50 | 1 | yes |"]
+    assert [phase_diagnostics._fmt(x) for x in (1646.4, 999.6, 999.4, 0.00744, 2e7, float("nan"))] == [
+        "1646", "1000", "999", "0.00744", "2e+07", "–"]
     # the plateau table: K = 3 needs 6 evaluations (none here); K = 1: the last against the one before
     plateau = lambda t: t.split("## Plateau\n", 1)[1].lstrip("\n").split("\n\n", 2)[1].splitlines()[2:]  # noqa: E731
     assert plateau(text) == []
