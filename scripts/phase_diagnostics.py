@@ -28,7 +28,9 @@ at each logged point, the energy step's first-order change of L_R over the size 
 (positive: the energy step undoes that share of the task step's progress). Base (``sac_lambda.py``)
 logs no ``pegrad/*``: its rows show the same task's learning phase for comparison.
 
-Defaults: ``--phases`` three equal phases of the longest run found. ``pegrad/*`` and the
+Defaults: ``--phases`` three equal phases of the longest run found; ``--base-phases``: per task,
+phases from Base's learning (up to where the mean of its seeds first reaches 50 % of its last K
+evaluations' mean, up to 90 %, and after), so the forms are compared with Base's learning phase. ``pegrad/*`` and the
 evaluation's scalars need the run dirs (a ``runs.csv`` of plot.py holds return and energy only).
 """
 
@@ -141,14 +143,50 @@ def plateau_table(runs: list[plot.Run], k: int) -> list[str]:
     return lines + [""]
 
 
-def phase_tables(runs: list[plot.Run], edges: list[float]) -> list[str]:
-    phases = list(zip(edges[:-1], edges[1:]))
+def base_edges(task_runs: list[plot.Run], k: int) -> tuple[list[float], str] | None:
+    """Phase edges from the reference's (Base's) learning: 0, the first evaluation where the mean over
+    its seeds (at the steps every seed evaluated) reaches 50 % of the mean of its last ``k``, the first
+    at 90 %, and the task's last logged step; with the sentence saying so. None without a reference
+    whose curve ends above 0."""
+    ref = plot.reference_method({r.method for r in task_runs})
+    curves = [series(r, "eval/return") for r in task_runs if r.method == ref]
+    curves = [c for c in curves if c is not None]
+    if ref is None or not curves:
+        return None
+    steps = curves[0][0]
+    for st, _ in curves[1:]:
+        steps = np.intersect1d(steps, st)
+    if not len(steps):
+        return None
+    mean = np.mean([plot._at_steps(st, va, steps) for st, va in curves], axis=0)
+    target = float(mean[-k:].mean())
+    if target <= 0:
+        return None
+    s50, s90 = (float(steps[np.argmax(mean >= f * target)]) for f in (0.5, 0.9))
+    last = float(max(int(st[-1]) for r in task_runs for st, _ in r.scalars.values() if len(st)))
+    edges = sorted({0.0, s50, s90, max(last, s90)})
+    why = (f"Phases from {plot.method_label(ref)}'s learning (the mean over its {len(curves)} seed(s)): it first reaches "
+           f"50 % of its last {k} evaluations' mean ({_fmt(target)}) at {int(s50)} and 90 % at {int(s90)}.")
+    return edges, why
+
+
+def phase_tables(runs: list[plot.Run], edges: list[float] | None, plateau_k: int = 3) -> list[str]:
+    """``edges`` None: per task, :func:`base_edges` (thirds of the task's longest run without a reference)."""
     lines: list[str] = []
     used: list[tuple[str, str, str]] = []
     for task in sorted({r.task for r in runs}):
         task_runs = [r for r in runs if r.task == task]
         methods = plot.method_order({r.method for r in task_runs})
-        lines += [f"## {task}", "", "| diagnostic | method | " + " | ".join(f"({_k(a)}, {_k(b)}]" for a, b in phases) + " |",
+        why = None
+        if edges is not None:
+            task_edges = edges
+        else:
+            got = base_edges(task_runs, plateau_k)
+            task_edges, why = got if got is not None else (default_phases(task_runs), "No reference curve above 0: "
+                                                           "phases are thirds of the task's longest run.")
+        phases = list(zip(task_edges[:-1], task_edges[1:]))
+        lines += [f"## {task}", ""] + ([why, ""] if why else [])
+        lines += ["| diagnostic | method | " + " | ".join(f"({_k(a)}, {_k(b)}]" for a, b in phases) + " |",
                   "| --- | --- |" + " --- |" * len(phases)]
         for name, tag, help_ in ROWS:
             for m in methods:
@@ -177,12 +215,12 @@ def phase_tables(runs: list[plot.Run], edges: list[float]) -> list[str]:
     return lines + [""]
 
 
-def report(runs: list[plot.Run], edges: list[float], plateau_k: int = 3) -> str:
+def report(runs: list[plot.Run], edges: list[float] | None, plateau_k: int = 3) -> str:
     head = ["# Diagnostics per phase of training", "",
             "A phase (a, b] holds the points logged at steps a < step ≤ b; a run's value is the mean of its "
             "points there, a cell the mean over seeds [min, max over seeds] (n = the seeds with a point in "
             "the phase, when fewer than all). Made by `scripts/phase_diagnostics.py`.", ""]
-    return "\n".join(head + runs_table(runs) + plateau_table(runs, plateau_k) + phase_tables(runs, edges))
+    return "\n".join(head + runs_table(runs) + plateau_table(runs, plateau_k) + phase_tables(runs, edges, plateau_k))
 
 
 def parse_args(argv=None):
@@ -192,6 +230,9 @@ def parse_args(argv=None):
     ap.add_argument("--out", type=Path, default=None, help="markdown file to write (default: stdout only)")
     ap.add_argument("--phases", type=float, nargs="+", metavar="EDGE", default=None,
                     help="phase edges in env steps, ascending (default: thirds of the longest run)")
+    ap.add_argument("--base-phases", action="store_true",
+                    help="per task, phases from Base's learning instead: up to where its mean return first reaches "
+                         "50 %% of its last K evaluations' mean (--plateau K), up to 90 %%, and after")
     ap.add_argument("--plateau", type=int, default=3, metavar="K",
                     help="the plateau table compares each run's last K evaluations with the K before (default 3)")
     ap.add_argument("--tasks", default=None, help="comma-separated tasks (default: all found)")
@@ -200,6 +241,8 @@ def parse_args(argv=None):
     args = ap.parse_args(argv)
     if args.phases is not None and (len(args.phases) < 2 or sorted(set(args.phases)) != args.phases):
         ap.error("--phases needs at least two strictly ascending edges")
+    if args.phases is not None and args.base_phases:
+        ap.error("--phases and --base-phases exclude each other")
     if args.plateau < 1:
         ap.error("--plateau must be >= 1")
     if args.seeds is not None:
@@ -223,7 +266,7 @@ def main(argv=None) -> int:
         for r in runs:
             if not r.scalars:
                 r.scalars = plot.read_scalars(r.path)
-        edges = args.phases or default_phases(runs)
+        edges = None if args.base_phases else (args.phases or default_phases(runs))
     except plot.PlotError as e:
         print(f"phase_diagnostics.py: {e}", file=sys.stderr)
         return 1

@@ -161,7 +161,8 @@ def write_events(run_dir: Path, scalars: dict):
 
 def table_rows(text: str, task: str) -> dict:
     """{(diagnostic, method): [cells]} of the task's table."""
-    block = text.split(f"## {task}\n", 1)[1].lstrip("\n").split("\n\n", 1)[0]
+    blocks = text.split(f"## {task}\n", 1)[1].split("## ", 1)[0].split("\n\n")
+    block = next(b.strip("\n") for b in blocks if b.strip("\n").startswith("| diagnostic |"))
     out = {}
     for ln in block.splitlines()[2:]:
         cells = [c.strip() for c in ln.strip("|").split("|")]
@@ -222,6 +223,27 @@ def test_phase_diagnostics_on_crafted_runs(tmp_path):
     assert p.returncode == 1 and p.stderr.count("\n") == 1
     p = sh([PY, PHASES, root, "--phases", "100", "0"], check=False)
     assert p.returncode == 2 and "ascending" in p.stderr
+
+
+def test_phase_diagnostics_phases_from_bases_learning(tmp_path):
+    root = tmp_path / "sw"
+    steps = (100, 200, 300, 400)
+    for seed, rets in ((1, (0.0, 40.0, 80.0, 100.0)), (2, (0.0, 60.0, 100.0, 100.0))):
+        write_events(root / "quadruped-walk" / "base" / f"seed{seed}", {"eval/return": list(zip(steps, rets))})
+    write_events(root / "quadruped-walk" / "pegrad" / "seed1", {
+        "eval/return": list(zip(steps, (0.0, 10.0, 20.0, 30.0))),
+        "pegrad/rescale_frac": [(150, 1.0), (250, 0.5), (350, 0.25), (450, 0.125)]})
+    # Base's mean curve 0, 50, 90, 100; last 2 evaluations' mean 95: 50 % (47.5) first at 200, 90 % (85.5) at 300;
+    # the task's last logged step 450
+    p = sh([PY, PHASES, root, "--base-phases", "--plateau", "2"])
+    assert ("Phases from Base's learning (the mean over its 2 seed(s)): it first reaches 50 % of its last 2 "
+            "evaluations' mean (95) at 200 and 90 % at 300.") in p.stdout
+    assert "| diagnostic | method | (0, 200] | (200, 300] | (300, 450] |" in p.stdout
+    rows = table_rows(p.stdout, "quadruped-walk")
+    assert rows[("cap binds", "PEGrad")] == ["1", "0.5", "0.188"]
+    assert rows[("return", "Base")] == ["25 [20, 30]", "90 [80, 100]", "100 [100, 100]"]
+    p = sh([PY, PHASES, root, "--base-phases", "--phases", "0", "100"], check=False)
+    assert p.returncode == 2 and "exclude each other" in p.stderr
 
 
 @pytest.mark.skipif(not (REPO / "sac_pegrad.py").is_file(), reason="no sac_pegrad.py")
