@@ -55,6 +55,8 @@ def patch_cleanrl(src: str, hidden: int) -> str:
         ("hidden width", r"(nn\.Linear\([^\n]*?)\b256\b", lambda m: f"{m.group(1)}{hidden}"),
     ]
     for name, pat, rep in steps:
+        if name == "hidden width" and hidden == 256:
+            continue  # CleanRL's own width
         n_before = src
         src = re.sub(pat, rep, src)
         if src == n_before:
@@ -63,7 +65,7 @@ def patch_cleanrl(src: str, hidden: int) -> str:
     for _ in range(3):  # nn.Linear(256, 256): the second 256 on the same line
         src = re.sub(r"(nn\.Linear\(\d+, )256\)", rf"\g<1>{hidden})", src)
     src = re.sub(r"(nn\.Linear\(\n[^\n]*\n\s*)256,", rf"\g<1>{hidden},", src)  # the critic's first layer
-    if re.search(r"nn\.Linear\([^)]*\b256\b", src):
+    if hidden != 256 and re.search(r"nn\.Linear\([^)]*\b256\b", src):
         raise SystemExit("error: a 256-wide nn.Linear of CleanRL's SAC was left unpatched")
     return src
 
