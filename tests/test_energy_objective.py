@@ -236,7 +236,7 @@ def test_energy_warmup_ramps_the_energy_step_in(monkeypatch):
     for k in range(6):
         batch = rb.sample(args.batch_size)
         torch.manual_seed(10 + k)
-        g_r, g_e, *_ = sac_pegrad.actor_gradients(L.actor, L.qf, sac_pegrad.normalize(batch["obs"], stats),
+        g_r, g_e, *_ = sac_pegrad.actor_gradients(L.actor, L.qf, sac_common.normalize(batch["obs"], stats),
                                                   L.alpha_t, L.energy_scale, L.actor_params)
         full = sac_pegrad.pegrad_project(g_r, g_e, cap_by_task=True)[0]
         torch.manual_seed(10 + k)

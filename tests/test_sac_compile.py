@@ -223,14 +223,14 @@ def _sequential_evaluate(actor, stats, args, device, make_env, qf, energy_scale)
 @pytest.mark.parametrize("env", ["cartpole-balance", "hopper-hop"])
 def test_lockstep_evaluation_gives_the_sequential_numbers(env):
     args = sac_pegrad.Args(env=env, arch="mlp", hidden_dim=32, eval_episodes=3, gamma=0.9, cuda=False)
-    e = sac_pegrad.make_env(args, seed=0)
+    e = sac_common.make_env(args, seed=0)
     obs_dim, act_dim = e.observation_space.shape[0], e.action_space.shape[0]
     e.close()
     torch.manual_seed(3)
     actor, qf = sac_pegrad.Actor(obs_dim, act_dim, args), sac_pegrad.Critics(obs_dim, act_dim, args)
     norm = sac_common.ObsNormalizer(obs_dim)
     norm.update(torch.randn(64, obs_dim) * 2 + 1)
-    new = sac_common.evaluate(actor, norm.torch_stats(), args, "cpu", sac_pegrad.make_env, qf, 1.7)
-    old = _sequential_evaluate(actor, norm.torch_stats(), args, "cpu", sac_pegrad.make_env, qf, 1.7)
+    new = sac_common.evaluate(actor, norm.torch_stats(), args, "cpu", sac_common.make_env, qf, 1.7)
+    old = _sequential_evaluate(actor, norm.torch_stats(), args, "cpu", sac_common.make_env, qf, 1.7)
     for k, v in old.items():
         assert new[k] == pytest.approx(v, rel=1e-6, abs=1e-9), k
