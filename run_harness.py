@@ -265,13 +265,16 @@ def open_run(args, default_dir: str, start_step: int, resumed: bool, device=None
                    id=re.sub(r"[^A-Za-z0-9_-]", "_", os.path.basename(os.path.normpath(args.run_dir)))[-64:],
                    resume="allow", save_code=True)
     # A fresh run in a directory that already holds event files (a run killed before its first
-    # checkpoint, restarted by sweep.sh) purges them from step 0, or TensorBoard and plot.py would
-    # read the dead run's curve and the new one as one series.
-    stale = not resumed and any(f.startswith("events.out.tfevents.") for f in os.listdir(args.run_dir))
+    # checkpoint, restarted by sweep.sh) deletes them, or TensorBoard and plot.py would read the
+    # dead run's curve and the new one as one series. (A purge step does not do: it acts only on
+    # files that sort after the old ones, and two files written in the same second may not.)
+    stale = [] if resumed else [f for f in os.listdir(args.run_dir) if f.startswith("events.out.tfevents.")]
     if stale:
         print(f"{args.run_dir}: already holds event files and no checkpoint to resume; "
-              "starting fresh, readers drop the old events", flush=True)
-    writer = SummaryWriter(args.run_dir, purge_step=start_step + 1 if resumed else (0 if stale else None))
+              "starting fresh, the old events are deleted", flush=True)
+        for f in stale:
+            os.remove(os.path.join(args.run_dir, f))
+    writer = SummaryWriter(args.run_dir, purge_step=start_step + 1 if resumed else None)
     _RUN["run_dir"] = args.run_dir
     if not resumed:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import sac_common
 import sac_optim
 import sac_pcgrad
 import sac_pegrad
