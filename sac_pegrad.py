@@ -570,8 +570,6 @@ def main(args: Args | run_harness.Cli) -> None:
             sac_common.CudaGraphStep(f) for f in (critic_update, actor_update, actor_update_diag))
 
     start_time, logs, diag = time.time(), {}, {}
-    if run_state["global_step"] >= args.learning_starts:
-        progress.mark("learning")
     for global_step in range(run_state["global_step"], args.total_timesteps):
         # ALGO LOGIC: act (uniform random actions during the warm-up), step the env, store the transition
         obs_t = torch.as_tensor(np.asarray(obs, np.float32), device=device)
@@ -593,7 +591,6 @@ def main(args: Args | run_harness.Cli) -> None:
             if run_state["energy_scale"] is None:  # s, fixed once: the warm-up's mean energy per step
                 run_state["energy_scale"] = max(float(rb.column("energy")[:rb.size].mean()), 1e-6)
                 agent.energy_scale.fill_(run_state["energy_scale"])
-                progress.mark("learning")
             rb.sample(args.batch_size)  # into `data`
             logs.update(critic_update())
             if global_step % args.policy_frequency == 0:
@@ -607,6 +604,8 @@ def main(args: Args | run_harness.Cli) -> None:
             if global_step % args.target_network_frequency == 0:
                 with torch.no_grad():
                     torch._foreach_lerp_(agent.target_params, agent.q_params, args.tau)
+            if progress.phase != "learning":  # after the first updates, so a --compile run's estimate leaves out the compile
+                progress.mark("learning")
             if global_step % args.log_every == 0:
                 sps = int((global_step + 1 - progress.start) / (time.time() - start_time))
                 log_scalars(writer, global_step, logs, diag, agent, run_state, sps)
