@@ -22,11 +22,15 @@ import run_harness
 class ObsNormalizer:
     """Running mean/variance (parallel Welford, count starts at 1e-4); ``(x - mean) / sqrt(var + 1e-8)``.
 
-    The statistics live on ``device`` (float64) and are updated there with tensor ops, no host
-    round trip; :meth:`torch_stats` returns float32 ``(mean, 1/std)`` tensors that every update
-    rewrites in place (the same tensors all run long, so a captured step reads the current
-    values). The count is a host float (it only grows by the batch size). The checkpoint
-    format (numpy arrays, a float count) is the one the scripts always wrote.
+    The statistics live on ``device`` (float64); :meth:`torch_stats` returns float32 ``(mean,
+    1/std)`` tensors that every update rewrites in place (the same tensors all run long, so a
+    captured step reads the current values). On a GPU the update is tensor ops, no host round
+    trip. On a CPU it is numpy on views of the same tensors, the same arithmetic in the same
+    order: about 20 us a step instead of the 0.37 ms that a dozen torch dispatches on a
+    17-element vector cost (measured in a compiled hidden-64 loop; ``tests/test_sac_compile.py``
+    checks that both paths agree bit for bit). The count is a host float (it only grows by the
+    batch size). The checkpoint format (numpy arrays, a float count) is the one the scripts
+    always wrote.
     """
 
     def __init__(self, dim: int, enabled: bool = True, device="cpu"):
@@ -34,6 +38,8 @@ class ObsNormalizer:
         f = dict(dtype=torch.float64, device=self.device)
         self._mean, self._var, self.count = torch.zeros(dim, **f), torch.ones(dim, **f), 1e-4
         self._stats = (torch.zeros(dim, device=self.device), torch.ones(dim, device=self.device))
+        on_cpu = self.device.type == "cpu"
+        self._np = tuple(t.numpy() for t in (self._mean, self._var) + self._stats) if on_cpu else None
         self._refresh()
 
     @property
@@ -45,11 +51,19 @@ class ObsNormalizer:
         return self._var.cpu().numpy()
 
     def _refresh(self) -> None:
+        if self._np is not None:
+            mean, var, shift, scale = self._np
+            shift[...] = mean
+            scale[...] = 1.0 / np.sqrt(var + 1e-8)  # what rsqrt computes on a CPU: 1 / sqrt, both exact
+            return
         self._stats[0].copy_(self._mean)
         self._stats[1].copy_((self._var + 1e-8).rsqrt())
 
     def update(self, x) -> None:
         if not self.enabled:
+            return
+        if self._np is not None:
+            self._update_numpy(np.asarray(x).astype(np.float64).reshape(-1, self._mean.numel()))
             return
         x = torch.as_tensor(x, device=self.device).to(torch.float64).reshape(-1, self._mean.numel())
         b = x.shape[0]
@@ -58,6 +72,20 @@ class ObsNormalizer:
         delta, tot = b_mean - self._mean, self.count + b
         self._var.mul_(self.count).add_(b_var * b + delta.square() * (self.count * b / tot)).div_(tot)
         self._mean.add_(delta * (b / tot))
+        self.count = tot
+        self._refresh()
+
+    def _update_numpy(self, x: np.ndarray) -> None:
+        """:meth:`update` on a CPU: the tensor path's operations, in its order, in numpy."""
+        mean, var = self._np[0], self._np[1]
+        b = x.shape[0]
+        b_mean = x[0] if b == 1 else x.mean(0)
+        b_var = x.var(0) if b > 1 else np.zeros_like(b_mean)
+        delta, tot = b_mean - mean, self.count + b
+        var *= self.count
+        var += b_var * b + np.square(delta) * (self.count * b / tot)
+        var /= tot
+        mean += delta * (b / tot)
         self.count = tot
         self._refresh()
 
@@ -246,6 +274,14 @@ def evaluate(actor, obs_stats, args, device, make_env, qf=None, energy_scale=Non
         out.update(qe_pred=q_pred / n_q, qe_mc=q_mc / n_q, qe_bias=(q_pred - q_mc) / n_q,
                    qe_rel_bias=(q_pred - q_mc) / max(abs(q_mc), 1e-12))
     return out
+
+
+#: inductor's options for ``--compile``. Its generated wrapper re-checks every input's size,
+#: stride and alignment on each call, which dynamo's guards have already checked before they
+#: let the call in (the steps' tensors never change shape). At --arch mlp --hidden-dim 64 on one
+#: CPU thread those asserts cost about 0.5 ms of a ~6 ms critic + actor + acting step
+#: (``scripts/bench_update.py --table --table-asserts``).
+INDUCTOR_OPTIONS = {"size_asserts": False, "scalar_asserts": False, "alignment_asserts": False}
 
 
 @dataclasses.dataclass

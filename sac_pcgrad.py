@@ -482,7 +482,8 @@ def main(args: Args | run_harness.Cli) -> None:
     if args.compile:  # each update one graph (losses, gradients, projection, Adam), and acting
         torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
         policy, critic_update, actor_update, actor_update_diag = (
-            torch.compile(f, fullgraph=True) for f in (policy, critic_update, actor_update, actor_update_diag))
+            torch.compile(f, fullgraph=True, options=sac_common.INDUCTOR_OPTIONS)
+            for f in (policy, critic_update, actor_update, actor_update_diag))
     if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
         critic_update, actor_update, actor_update_diag = (
             sac_common.CudaGraphStep(f) for f in (critic_update, actor_update, actor_update_diag))

@@ -34,6 +34,8 @@ updates/s, the compile time (first calls minus steady state), the update's FLOPs
 (``FlopCounterMode``), the GFLOP/s it achieves, and the GFLOP/s this machine's matmuls reach at
 exactly the update's matmul shapes (every mm/bmm/baddbmm/addmm of one step, recorded and
 replayed alone, in the same run): the update's fraction of the compute bound.
+``--table-asserts`` adds the mode ``asserts``: ``--compile`` with inductor's default options (its
+runtime size/stride/alignment asserts on), i.e. what ``sac_common.INDUCTOR_OPTIONS`` saves.
 
 Part 2 (``--sps``): full training-loop steps/s of the three scripts side by
 side on one env (TensorBoard ``charts/SPS`` at the end of each run; the
@@ -77,9 +79,10 @@ def timeit(fn, iters: int) -> float:
     return (time.perf_counter() - t0) / iters * 1e3
 
 
-def script_updates(mod, args, L, rb, stats):
+def script_updates(mod, args, L, rb, stats, options=None):
     """``critic()`` (sample a batch, then the critic update) and ``actor()`` (the actor update, no
-    diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` / ``--cudagraphs``."""
+    diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` / ``--cudagraphs``
+    (``options``: inductor's options instead of the scripts' ``sac_common.INDUCTOR_OPTIONS``)."""
     import sac_common
 
     data = rb.batch
@@ -88,7 +91,9 @@ def script_updates(mod, args, L, rb, stats):
                     else (lambda: mod.update_actor(L, data, stats, diagnose=False)))
     if args.compile:
         torch._dynamo.config.trace_autograd_ops = True
-        critic_update, actor_update = (torch.compile(f, fullgraph=True) for f in (critic_update, actor_update))
+        opts = sac_common.INDUCTOR_OPTIONS if options is None else options
+        critic_update, actor_update = (torch.compile(f, fullgraph=True, options=opts)
+                                       for f in (critic_update, actor_update))
     if args.cudagraphs:
         critic_update, actor_update = (sac_common.CudaGraphStep(f) for f in (critic_update, actor_update))
 
@@ -116,7 +121,8 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
 
 def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
     """One env step's updates of the script (a critic step, an actor step, as its ``main`` wraps
-    them for ``mode``: eager, compile or cudagraphs) on a filled buffer of random rows."""
+    them for ``mode``: eager, compile, cudagraphs, or ``asserts``: compile with inductor's default
+    options, its runtime size/stride asserts on) on a filled buffer of random rows."""
     import sac_common
 
     torch.manual_seed(0)
@@ -130,7 +136,7 @@ def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
     rb.size, rb.pos = 10_000, 0
     rb.size_t.fill_(10_000.0)
     norm = sac_common.ObsNormalizer(obs_dim, device=DEVICE)
-    critic, actor = script_updates(mod, args, L, rb, norm.torch_stats())
+    critic, actor = script_updates(mod, args, L, rb, norm.torch_stats(), options={} if mode == "asserts" else None)
 
     def one():
         critic()
@@ -180,7 +186,8 @@ def _matmul_bound(fn) -> tuple[float, float]:
     return float(flops), best
 
 
-def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: int, repeats: int) -> None:
+def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: int, repeats: int,
+              asserts: bool = False) -> None:
     """Part 1c: the CPU speed table (see the module docstring)."""
     scripts = (("lambda --lam 0", sac_lambda, {"lam": 0.0}), ("pegrad (default)", sac_pegrad, {"diag_every": 0}))
     print(f"\n[cpu table] obs {obs_dim}, act {act_dim}, batch {batch}, --arch mlp; one critic + one actor step "
@@ -191,8 +198,9 @@ def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: i
         for nt in threads:
             torch.set_num_threads(nt)
             fns, ctime = {}, {}
+            modes = ("eager", "compile") + (("asserts",) if asserts else ())
             for name, mod, extra in scripts:
-                for mode in ("eager", "compile"):
+                for mode in modes:
                     torch._dynamo.reset()
                     fn = _learner_steps(mod, extra, "mlp", hidden, obs_dim, act_dim, batch, mode)
                     t0 = time.perf_counter()
@@ -218,10 +226,10 @@ def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: i
             for name, _, _ in scripts:
                 e_cpu = fns[(name, "eager")][0]
                 flops, bound = ctime[(name, "flops")], ctime[(name, "bound")]
-                for mode in ("eager", "compile"):
+                for mode in modes:
                     c, w = fns[(name, mode)]
                     gfs = flops / (c / 1e3) / 1e9
-                    comp = f"{ctime[(name, mode)]:10.1f}" if mode == "compile" else f"{'-':>10}"
+                    comp = f"{ctime[(name, mode)]:10.1f}" if mode != "eager" else f"{'-':>10}"
                     print(f"  {name:<17}{hidden:>6}{nt:>4}{mode:>9}{c:8.2f}{w:8.2f}{1e3 / c:7.0f}{e_cpu / c:8.2f}"
                           f"{comp}{flops / 1e9:7.3f}{gfs:6.1f}{bound:6.1f}{gfs / bound:8.0%}")
 
@@ -369,6 +377,8 @@ def main() -> None:
     p.add_argument("--table", action="store_true", help="the CPU speed table (part 1c) only")
     p.add_argument("--table-hidden", type=int, nargs="+", default=[64, 256])
     p.add_argument("--table-threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--table-asserts", action="store_true",
+                   help="the table also times --compile with inductor's default options (its runtime asserts on)")
     p.add_argument("--sps", action="store_true", help="also measure full training-loop SPS of the three scripts")
     p.add_argument("--sps-env", default="cheetah-run")
     p.add_argument("--sps-arch", default="mlp")
@@ -386,7 +396,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, obs {a.obs_dim}, act {a.act_dim}, "
           f"batch {a.batch_size}, hidden {a.hidden_dim}")
     if a.table:
-        cpu_table(a.obs_dim, a.act_dim, a.batch_size, a.table_hidden, a.table_threads, a.iters, a.repeats)
+        cpu_table(a.obs_dim, a.act_dim, a.batch_size, a.table_hidden, a.table_threads, a.iters, a.repeats,
+                  a.table_asserts)
         return
     for arch in a.archs:
         with DEVICE:  # part 1 on the chosen device

@@ -157,6 +157,31 @@ def test_masked_adam_is_torch_adam_and_skips_bit_for_bit():
     assert float(o_mine.state[mine[0]]["step"]) == 5.0
 
 
+def test_cpu_normaliser_numpy_path_equals_the_tensor_path_bit_for_bit():
+    """The CPU path (numpy on views of the statistics) and the device path (tensor ops) are
+    the same arithmetic: equal to the last bit, single observations and batches alike."""
+    rng = np.random.default_rng(3)
+    fast, ref = sac_common.ObsNormalizer(17), sac_common.ObsNormalizer(17)
+    assert fast._np is not None
+    ref._np = None  # the tensor ops a GPU runs, here on the CPU
+    scale = np.exp(rng.normal(size=17) * 3)  # magnitudes 1e-4 .. 1e4, as dm_control's are
+    for i in range(2000):
+        x = (rng.normal(size=17) * scale + scale).astype(np.float32)
+        fast.update(torch.as_tensor(x))
+        ref.update(torch.as_tensor(x))
+        if i % 500 == 0:
+            xb = (rng.normal(size=(7, 17)) * scale).astype(np.float32)
+            fast.update(xb)
+            ref.update(torch.as_tensor(xb))
+            np.testing.assert_allclose(fast.var, ref.var, rtol=1e-12)  # batch reductions: numpy's order
+            fast.load_state_dict(ref.state_dict())
+    assert fast.count == ref.count
+    assert np.array_equal(fast.mean, ref.mean) and np.array_equal(fast.var, ref.var)
+    for a, b in zip(fast.torch_stats(), ref.torch_stats()):
+        assert torch.equal(a, b)
+    assert not np.array_equal(fast.mean, np.zeros(17))  # it did learn something
+
+
 def test_device_normaliser_and_buffer_match_the_numpy_ones():
     rng = np.random.default_rng(1)
     xs = rng.normal(size=(50, 4)) * [1, 10, 0.1, 3] + [0, 5, -2, 1]

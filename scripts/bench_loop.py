@@ -1,0 +1,115 @@
+"""Full-loop speed of a SAC script, code against code and mode against mode (figures, not a test).
+
+    git worktree add --detach /tmp/pegrad-ref 83dab9c   # the code to compare against ("today's")
+    python scripts/bench_loop.py --ref /tmp/pegrad-ref --rounds 3
+
+Each program is a whole ``python SCRIPT ...`` process on one torch thread (``OMP_NUM_THREADS=1``),
+the programs alternated within every round, so a shared machine's load hits all alike. Programs:
+``ref`` (the ``--ref`` checkout, eager), ``eager`` and ``compile`` (this checkout, without and with
+``--compile``). Each run is ``--learning-starts`` random steps, then ``--steps`` learning steps,
+with no evaluation, checkpoint or progress line. Reported per program and round:
+
+* **learning steps/s**: from the TensorBoard wall times of ``losses/qf1_loss``, between the
+  first log at or after ``learning_starts + --skip`` (compile and warm-up excluded) and the last;
+* the whole process's wall time and CPU time (compile, imports and the random steps included).
+
+The last lines give each program's median over rounds and, per round, its ratio to ``ref`` (the
+median of those ratios is the figure to quote: a ratio inside one round is what the load leaves
+comparable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def learning_sps(run_dir: Path, first: int) -> float:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(run_dir))
+    ea.Reload()
+    q = ea.Scalars("losses/qf1_loss")
+    lo = next(x for x in q if x.step >= first)
+    hi = q[-1]
+    if hi.step <= lo.step:
+        raise SystemExit(f"error: {run_dir}: too few logged steps after {first}; raise --steps")
+    return (hi.step - lo.step) / (hi.wall_time - lo.wall_time)
+
+
+def run_once(code: Path, script: str, extra: list[str], a, run_dir: Path) -> dict:
+    cmd = [sys.executable, str(code / script), "--env", a.env, "--arch", "mlp", "--hidden-dim", str(a.hidden_dim),
+           "--total-timesteps", str(a.learning_starts + a.steps), "--learning-starts", str(a.learning_starts),
+           "--eval-every", "0", "--eval-episodes", "1", "--checkpoint-every", "0", "--no-checkpoint-buffer",
+           "--log-every", str(a.log_every), "--print-every", "1000000000", "--no-cuda", "--run-dir", str(run_dir),
+           *a.script_args, *extra]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(code)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode != 0:
+        raise SystemExit(f"error: {' '.join(cmd)} exited {p.returncode}:\n{p.stderr[-2000:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"sps": learning_sps(run_dir, a.learning_starts + a.skip), "wall": wall, "cpu": cpu}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ref", required=True, help="a checkout (e.g. a git worktree) of the code to compare against")
+    p.add_argument("--script", default="sac_pegrad.py")
+    p.add_argument("--env", default="cheetah-run")
+    p.add_argument("--hidden-dim", type=int, default=64)
+    p.add_argument("--learning-starts", type=int, default=5000)
+    p.add_argument("--steps", type=int, default=5000, help="learning steps after learning_starts")
+    p.add_argument("--skip", type=int, default=1000, help="learning steps left out of the rate (compile, warm-up)")
+    p.add_argument("--log-every", type=int, default=500)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--programs", nargs="+", default=["ref", "eager", "compile"], choices=["ref", "eager", "compile"])
+    p.add_argument("--script-args", nargs=argparse.REMAINDER, default=[],
+                   help="more flags for every program's script (last on the line)")
+    a = p.parse_args()
+    ref = Path(a.ref).resolve()
+    if not (ref / a.script).is_file():
+        raise SystemExit(f"error: --ref {ref} has no {a.script}; give a checkout of this repository")
+    progs = {"ref": (ref, []), "eager": (ROOT, []), "compile": (ROOT, ["--compile"])}
+    res = {k: [] for k in a.programs}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_loop_"))
+    print(f"{a.script} --env {a.env} --arch mlp --hidden-dim {a.hidden_dim}, {a.learning_starts} random + "
+          f"{a.steps} learning steps, 1 thread; ref = {ref}")
+    try:
+        for r in range(1, a.rounds + 1):
+            for name in a.programs:
+                code, extra = progs[name]
+                out = run_once(code, a.script, extra, a, tmp / f"{name}-{r}")
+                res[name].append(out)
+                print(f"round {r} {name:<8} learning steps/s {out['sps']:7.1f}   wall {out['wall']:7.1f} s   "
+                      f"cpu {out['cpu']:7.1f} s", flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print("\nmedian over rounds, and the median of the per-round ratios to ref:")
+    for name in a.programs:
+        sps = [o["sps"] for o in res[name]]
+        line = f"  {name:<8} learning steps/s {np.median(sps):7.1f}   wall {np.median([o['wall'] for o in res[name]]):7.1f} s"
+        if "ref" in res and name != "ref":
+            ratios = [o["sps"] / b["sps"] for o, b in zip(res[name], res["ref"])]
+            wr = [o["wall"] / b["wall"] for o, b in zip(res[name], res["ref"])]
+            line += (f"   steps/s x{np.median(ratios):.2f} of ref ({', '.join(f'{x:.2f}' for x in ratios)})"
+                     f"   wall x{np.median(wr):.2f}")
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
