@@ -284,6 +284,48 @@ def evaluate(actor, obs_stats, args, device, make_env, qf=None, energy_scale=Non
 INDUCTOR_OPTIONS = {"size_asserts": False, "scalar_asserts": False, "alignment_asserts": False}
 
 
+class WarmGuards:
+    """``--compile``: dynamo's guard checks, done while each step compiles, then switched off.
+
+    On every call of a compiled step, dynamo evaluates its guards: about 250 checks of the
+    Learner's tensors (dtype, shape, strides, aliasing) and of the Python values the step read.
+    That costs about 0.2 ms a call at --arch mlp --hidden-dim 64 on one CPU thread, three calls a
+    step. The loop's steps read the same tensors all run (fixed shapes, updated in place) and fixed
+    flags. So once each of the ``n`` wrapped steps has been called once (compiled under its
+    guards), :meth:`wrap`'s wrappers turn guard evaluation off for the process with
+    ``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``, and :func:`end_compiled` turns it
+    back on when the run ends. The risk is the one the flag's name says: a step whose guards would
+    have failed would run its old graph silently. ``tests/test_sac_compile.py`` runs each script's
+    loop with guards on and ``error_on_recompile`` (``WarmGuards.enabled = False``), showing that no
+    guard ever fails, and compares the compiled losses (guards off) with eager's.
+    """
+
+    enabled = True  # the tests' switch: False keeps every guard (to catch a recompile)
+
+    def __init__(self, n: int):
+        self.pending = n
+
+    def wrap(self, fn):
+        first = True
+
+        def step(*args):
+            nonlocal first
+            out = fn(*args)
+            if first:
+                first = False
+                self.pending -= 1
+                if self.pending == 0 and WarmGuards.enabled:
+                    torch.compiler.set_stance("default", skip_guard_eval_unsafe=True)
+            return out
+
+        return step
+
+
+def end_compiled() -> None:
+    """Guard evaluation back on (a no-op unless :class:`WarmGuards` turned it off)."""
+    torch.compiler.set_stance("default", skip_guard_eval_unsafe=False)
+
+
 @dataclasses.dataclass
 class SacRunArgs(run_harness.RunArgs):
     """The flags every SAC script shares beyond :class:`run_harness.RunArgs`: how the update steps run."""

@@ -359,8 +359,10 @@ def main(args: Args | run_harness.Cli) -> None:
     actor_update = lambda: update_actor(agent, data, obs_stats)  # noqa: E731
     if args.compile:  # each update one graph (losses, gradients, projection, Adam), and acting
         torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
+        # dynamo checks each step's guards until every step has compiled once, then no more
+        warm = sac_common.WarmGuards(3)
         policy, critic_update, actor_update = (
-            torch.compile(f, fullgraph=True, options=sac_common.INDUCTOR_OPTIONS)
+            warm.wrap(torch.compile(f, fullgraph=True, options=sac_common.INDUCTOR_OPTIONS))
             for f in (policy, critic_update, actor_update))
     if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
         critic_update, actor_update = (sac_common.CudaGraphStep(f) for f in (critic_update, actor_update))
@@ -408,6 +410,7 @@ def main(args: Args | run_harness.Cli) -> None:
     env.close()
     progress.close()
     writer.close()
+    sac_common.end_compiled()
     run_harness.mark_done(args.run_dir, args.total_timesteps)
     print(f"done: {args.run_dir}")
 

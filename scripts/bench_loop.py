@@ -5,8 +5,8 @@
 
 Each program is a whole ``python SCRIPT ...`` process on one torch thread (``OMP_NUM_THREADS=1``),
 the programs alternated within every round, so a shared machine's load hits all alike. Programs:
-``ref`` (the ``--ref`` checkout, eager), ``eager`` and ``compile`` (this checkout, without and with
-``--compile``). Each run is ``--learning-starts`` random steps, then ``--steps`` learning steps,
+``ref`` and ``ref-compile`` (the ``--ref`` checkout, without and with ``--compile``), ``eager`` and
+``compile`` (this checkout, without and with ``--compile``). Each run is ``--learning-starts`` random steps, then ``--steps`` learning steps,
 with no evaluation, checkpoint or progress line. Reported per program and round:
 
 * **learning steps/s**: from the TensorBoard wall times of ``losses/qf1_loss``, between the
@@ -77,14 +77,15 @@ def main() -> None:
     p.add_argument("--skip", type=int, default=1000, help="learning steps left out of the rate (compile, warm-up)")
     p.add_argument("--log-every", type=int, default=500)
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--programs", nargs="+", default=["ref", "eager", "compile"], choices=["ref", "eager", "compile"])
+    p.add_argument("--programs", nargs="+", default=["ref", "eager", "compile"], choices=["ref", "ref-compile", "eager", "compile"])
     p.add_argument("--script-args", nargs=argparse.REMAINDER, default=[],
                    help="more flags for every program's script (last on the line)")
     a = p.parse_args()
     ref = Path(a.ref).resolve()
     if not (ref / a.script).is_file():
         raise SystemExit(f"error: --ref {ref} has no {a.script}; give a checkout of this repository")
-    progs = {"ref": (ref, []), "eager": (ROOT, []), "compile": (ROOT, ["--compile"])}
+    progs = {"ref": (ref, []), "ref-compile": (ref, ["--compile"]),
+             "eager": (ROOT, []), "compile": (ROOT, ["--compile"])}
     res = {k: [] for k in a.programs}
     tmp = Path(tempfile.mkdtemp(prefix="bench_loop_"))
     print(f"{a.script} --env {a.env} --arch mlp --hidden-dim {a.hidden_dim}, {a.learning_starts} random + "

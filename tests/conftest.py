@@ -21,3 +21,15 @@ try:  # CI explores a fixed set of hypothesis examples (reproducible); local run
         settings.load_profile("ci")
 except ImportError:  # pragma: no cover
     pass
+
+
+try:  # a test that ends inside a --compile run (a failure) must not leave dynamo's guards off
+    import pytest
+
+    @pytest.fixture(autouse=True)
+    def _dynamo_guards_back_on():
+        yield
+        if "sac_common" in sys.modules:
+            sys.modules["sac_common"].end_compiled()
+except ImportError:  # pragma: no cover
+    pass

@@ -82,17 +82,44 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     assert int(L.skipped) == 0
 
 
-def test_twenty_training_steps_do_not_recompile(tmp_path, monkeypatch):
-    """The buffer grows, alpha is tuned, the energy scale is set, diagnostics come and go: no recompiles."""
+@pytest.mark.parametrize("name", ["sac_pegrad", "sac_pcgrad", "sac_lambda"])
+def test_forty_training_steps_do_not_recompile(name, tmp_path, monkeypatch):
+    """The buffer grows, alpha is tuned, the energy scale is set, diagnostics come and go: no
+    guard of any compiled step ever fails. This is what lets ``sac_common.WarmGuards`` stop
+    checking the guards once every step has compiled; here they stay on to catch a recompile."""
     real = torch.compile
-    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, **{**kw, "backend": "eager"}))
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, fullgraph=kw["fullgraph"], backend="eager"))
+    monkeypatch.setattr(sac_common.WarmGuards, "enabled", False)
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True
-    monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
-    cfg = {**TINY, "learning_starts": 100, "total_timesteps": 120, "log_every": 5, "diag_every": 3}
-    sac_pegrad.main(sac_pegrad.Args(**cfg, compile=True, run_dir=str(tmp_path)))
+    mod = SCRIPTS[name]
+    cfg = {**TINY, "learning_starts": 100, "total_timesteps": 140, "log_every": 5}
+    cfg.update({"lam": 0.1} if mod is sac_lambda else {"diag_every": 3})
+    with torch._dynamo.config.patch(error_on_recompile=True):  # (monkeypatch's undo deletes the option)
+        mod.main(mod.Args(**cfg, compile=True, run_dir=str(tmp_path)))
     s = scalars(tmp_path)
-    assert len(s["losses/qf1_loss"]) == 4 and len({v for _, v in s["losses/alpha"]}) > 1
+    assert len(s["losses/qf1_loss"]) == 8 and len({v for _, v in s["losses/alpha"]}) > 1
+
+
+def test_warm_guards_switch_guard_checks_off_after_every_step_compiled_and_back_on():
+    """Guards on until each wrapped step has run once, then off (a changed Python value is no
+    longer seen by a step with one graph: the documented risk), and on again after ``end_compiled``."""
+    torch._dynamo.reset()
+    x, k = torch.ones(3), {"a": 2.0, "b": 2.0}
+    try:
+        warm = sac_common.WarmGuards(2)
+        f, g = (warm.wrap(torch.compile(fn, fullgraph=True, backend="eager"))
+                for fn in (lambda: x * k["a"], lambda: x * k["b"]))
+        assert float(f()[0]) == 2.0
+        k["a"] = 4.0
+        assert float(f()[0]) == 4.0 and warm.pending == 1  # one step still to compile: guards on
+        assert float(g()[0]) == 2.0 and warm.pending == 0  # every step has now compiled: guards off
+        k["b"] = 5.0
+        assert float(g()[0]) == 2.0  # its one graph, silently
+    finally:
+        sac_common.end_compiled()
+    assert float(g()[0]) == 5.0
+    torch._dynamo.reset()
 
 
 def test_compiled_inductor_losses_equal_eager(tmp_path):
