@@ -276,14 +276,6 @@ def evaluate(actor, obs_stats, args, device, make_env, qf=None, energy_scale=Non
     return out
 
 
-#: inductor's options for ``--compile``. Its generated wrapper re-checks every input's size,
-#: stride and alignment on each call, which dynamo's guards have already checked before they
-#: let the call in (the steps' tensors never change shape). At --arch mlp --hidden-dim 64 on one
-#: CPU thread those asserts cost about 0.5 ms of a ~6 ms critic + actor + acting step
-#: (``scripts/bench_update.py --table --table-asserts``).
-INDUCTOR_OPTIONS = {"size_asserts": False, "scalar_asserts": False, "alignment_asserts": False}
-
-
 class WarmGuards:
     """``--compile``: dynamo's guard checks, done while each step compiles, then switched off.
 
@@ -295,7 +287,8 @@ class WarmGuards:
     guards), :meth:`wrap`'s wrappers turn guard evaluation off for the process with
     ``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``, and :func:`end_compiled` turns it
     back on when the run ends. The risk is the one the flag's name says: a step whose guards would
-    have failed would run its old graph silently. ``tests/test_sac_compile.py`` runs each script's
+    have failed would run its old graph silently (inductor's own size and stride asserts, which
+    stay on, would still stop a changed shape). ``tests/test_sac_compile.py`` runs each script's
     loop with guards on and ``error_on_recompile`` (``WarmGuards.enabled = False``), showing that no
     guard ever fails, and compares the compiled losses (guards off) with eager's.
     """

@@ -566,7 +566,7 @@ def main(args: Args | run_harness.Cli) -> None:
         # dynamo checks each step's guards until every step has compiled once, then no more
         warm = sac_common.WarmGuards(3 + bool(args.diag_every))
         policy, critic_update, actor_update, actor_update_diag = (
-            warm.wrap(torch.compile(f, fullgraph=True, options=sac_common.INDUCTOR_OPTIONS))
+            warm.wrap(torch.compile(f, fullgraph=True))
             for f in (policy, critic_update, actor_update, actor_update_diag))
     if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
         critic_update, actor_update, actor_update_diag = (

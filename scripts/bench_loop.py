@@ -11,7 +11,11 @@ with no evaluation, checkpoint or progress line. Reported per program and round:
 
 * **learning steps/s**: from the TensorBoard wall times of ``losses/qf1_loss``, between the
   first log at or after ``learning_starts + --skip`` (compile and warm-up excluded) and the last;
-* the whole process's wall time and CPU time (compile, imports and the random steps included).
+* the whole process's wall time and CPU time (compile, imports and the random steps included);
+* with ``--cpu``, **learning CPU ms per step**: each program also runs a second, shorter time
+  (``learning_starts + --skip`` steps), and the difference of the two processes' CPU times,
+  divided by ``--steps - --skip``, is the CPU time of the learning steps alone (imports, random
+  steps and compile cancel). CPU time is what a shared machine's load disturbs least.
 
 The last lines give each program's median over rounds and, per round, its ratio to ``ref`` (the
 median of those ratios is the figure to quote: a ratio inside one round is what the load leaves
@@ -48,9 +52,10 @@ def learning_sps(run_dir: Path, first: int) -> float:
     return (hi.step - lo.step) / (hi.wall_time - lo.wall_time)
 
 
-def run_once(code: Path, script: str, extra: list[str], a, run_dir: Path) -> dict:
+def run_once(code: Path, script: str, extra: list[str], a, run_dir: Path, steps: int | None = None) -> dict:
+    steps = a.steps if steps is None else steps
     cmd = [sys.executable, str(code / script), "--env", a.env, "--arch", "mlp", "--hidden-dim", str(a.hidden_dim),
-           "--total-timesteps", str(a.learning_starts + a.steps), "--learning-starts", str(a.learning_starts),
+           "--total-timesteps", str(a.learning_starts + steps), "--learning-starts", str(a.learning_starts),
            "--eval-every", "0", "--eval-episodes", "1", "--checkpoint-every", "0", "--no-checkpoint-buffer",
            "--log-every", str(a.log_every), "--print-every", "1000000000", "--no-cuda", "--run-dir", str(run_dir),
            *a.script_args, *extra]
@@ -63,7 +68,8 @@ def run_once(code: Path, script: str, extra: list[str], a, run_dir: Path) -> dic
     if p.returncode != 0:
         raise SystemExit(f"error: {' '.join(cmd)} exited {p.returncode}:\n{p.stderr[-2000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return {"sps": learning_sps(run_dir, a.learning_starts + a.skip), "wall": wall, "cpu": cpu}
+    sps = learning_sps(run_dir, a.learning_starts + a.skip) if steps == a.steps else float("nan")
+    return {"sps": sps, "wall": wall, "cpu": cpu}
 
 
 def main() -> None:
@@ -78,6 +84,8 @@ def main() -> None:
     p.add_argument("--log-every", type=int, default=500)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--programs", nargs="+", default=["ref", "eager", "compile"], choices=["ref", "ref-compile", "eager", "compile"])
+    p.add_argument("--cpu", action="store_true",
+                   help="also the learning steps' CPU ms per step, from a second, shorter run of each program")
     p.add_argument("--script-args", nargs=argparse.REMAINDER, default=[],
                    help="more flags for every program's script (last on the line)")
     a = p.parse_args()
@@ -95,20 +103,30 @@ def main() -> None:
             for name in a.programs:
                 code, extra = progs[name]
                 out = run_once(code, a.script, extra, a, tmp / f"{name}-{r}")
+                line = (f"round {r} {name:<11} learning steps/s {out['sps']:7.1f}   wall {out['wall']:7.1f} s   "
+                        f"cpu {out['cpu']:7.1f} s")
+                if a.cpu:
+                    short = run_once(code, a.script, extra, a, tmp / f"{name}-{r}-short", steps=a.skip)
+                    out["cpu_ms"] = (out["cpu"] - short["cpu"]) / (a.steps - a.skip) * 1e3
+                    line += f"   learning cpu {out['cpu_ms']:6.2f} ms/step"
                 res[name].append(out)
-                print(f"round {r} {name:<8} learning steps/s {out['sps']:7.1f}   wall {out['wall']:7.1f} s   "
-                      f"cpu {out['cpu']:7.1f} s", flush=True)
+                print(line, flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print("\nmedian over rounds, and the median of the per-round ratios to ref:")
     for name in a.programs:
         sps = [o["sps"] for o in res[name]]
-        line = f"  {name:<8} learning steps/s {np.median(sps):7.1f}   wall {np.median([o['wall'] for o in res[name]]):7.1f} s"
+        line = f"  {name:<11} learning steps/s {np.median(sps):7.1f}   wall {np.median([o['wall'] for o in res[name]]):7.1f} s"
         if "ref" in res and name != "ref":
             ratios = [o["sps"] / b["sps"] for o, b in zip(res[name], res["ref"])]
             wr = [o["wall"] / b["wall"] for o, b in zip(res[name], res["ref"])]
             line += (f"   steps/s x{np.median(ratios):.2f} of ref ({', '.join(f'{x:.2f}' for x in ratios)})"
                      f"   wall x{np.median(wr):.2f}")
+        if a.cpu:
+            line += f"\n  {'':<11} learning cpu {np.median([o['cpu_ms'] for o in res[name]]):6.2f} ms/step"
+            if "ref" in res and name != "ref":
+                cr = [b["cpu_ms"] / o["cpu_ms"] for o, b in zip(res[name], res["ref"])]
+                line += f"   x{np.median(cr):.2f} faster than ref ({', '.join(f'{x:.2f}' for x in cr)})"
         print(line)
 
 

@@ -34,8 +34,6 @@ updates/s, the compile time (first calls minus steady state), the update's FLOPs
 (``FlopCounterMode``), the GFLOP/s it achieves, and the GFLOP/s this machine's matmuls reach at
 exactly the update's matmul shapes (every mm/bmm/baddbmm/addmm of one step, recorded and
 replayed alone, in the same run): the update's fraction of the compute bound.
-``--table-asserts`` adds the mode ``asserts``: ``--compile`` with inductor's default options (its
-runtime size/stride/alignment asserts on), i.e. what ``sac_common.INDUCTOR_OPTIONS`` saves.
 
 Part 2 (``--sps``): full training-loop steps/s of the three scripts side by
 side on one env (TensorBoard ``charts/SPS`` at the end of each run; the
@@ -56,6 +54,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+import sac_common  # noqa: E402
 import sac_lambda  # noqa: E402
 import sac_pcgrad  # noqa: E402
 import sac_optim  # noqa: E402
@@ -79,10 +78,11 @@ def timeit(fn, iters: int) -> float:
     return (time.perf_counter() - t0) / iters * 1e3
 
 
-def script_updates(mod, args, L, rb, stats, options=None):
+def script_updates(mod, args, L, rb, stats):
     """``critic()`` (sample a batch, then the critic update) and ``actor()`` (the actor update, no
-    diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` / ``--cudagraphs``
-    (``options``: inductor's options instead of the scripts' ``sac_common.INDUCTOR_OPTIONS``)."""
+    diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` (guards checked on the
+    first calls, then off: ``sac_common.WarmGuards``; the caller ends with ``sac_common.end_compiled()``)
+    and ``--cudagraphs``."""
     import sac_common
 
     data = rb.batch
@@ -91,9 +91,8 @@ def script_updates(mod, args, L, rb, stats, options=None):
                     else (lambda: mod.update_actor(L, data, stats, diagnose=False)))
     if args.compile:
         torch._dynamo.config.trace_autograd_ops = True
-        opts = sac_common.INDUCTOR_OPTIONS if options is None else options
-        critic_update, actor_update = (torch.compile(f, fullgraph=True, options=opts)
-                                       for f in (critic_update, actor_update))
+        warm = sac_common.WarmGuards(2)
+        critic_update, actor_update = (warm.wrap(torch.compile(f, fullgraph=True)) for f in (critic_update, actor_update))
     if args.cudagraphs:
         critic_update, actor_update = (sac_common.CudaGraphStep(f) for f in (critic_update, actor_update))
 
@@ -111,6 +110,7 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
     for name, mod, extra in (("lambda", sac_lambda, {"lam": 0.01}), ("PCGrad+", sac_pcgrad, {}),
                              ("PEGrad", sac_pegrad, {"diag_every": 0})):
         for mode in modes:
+            sac_common.end_compiled()  # the previous mode's steps turned the guards off
             torch._dynamo.reset()
             one = _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode)
             for _ in range(5):  # warm-up: compiles, captures
@@ -121,8 +121,7 @@ def step_benchmarks(arch: str, obs_dim: int, act_dim: int, batch: int, hidden: i
 
 def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
     """One env step's updates of the script (a critic step, an actor step, as its ``main`` wraps
-    them for ``mode``: eager, compile, cudagraphs, or ``asserts``: compile with inductor's default
-    options, its runtime size/stride asserts on) on a filled buffer of random rows."""
+    them for ``mode``: eager, compile or cudagraphs) on a filled buffer of random rows."""
     import sac_common
 
     torch.manual_seed(0)
@@ -136,7 +135,7 @@ def _learner_steps(mod, extra, arch, hidden, obs_dim, act_dim, batch, mode):
     rb.size, rb.pos = 10_000, 0
     rb.size_t.fill_(10_000.0)
     norm = sac_common.ObsNormalizer(obs_dim, device=DEVICE)
-    critic, actor = script_updates(mod, args, L, rb, norm.torch_stats(), options={} if mode == "asserts" else None)
+    critic, actor = script_updates(mod, args, L, rb, norm.torch_stats())
 
     def one():
         critic()
@@ -186,8 +185,7 @@ def _matmul_bound(fn) -> tuple[float, float]:
     return float(flops), best
 
 
-def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: int, repeats: int,
-              asserts: bool = False) -> None:
+def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: int, repeats: int) -> None:
     """Part 1c: the CPU speed table (see the module docstring)."""
     scripts = (("lambda --lam 0", sac_lambda, {"lam": 0.0}), ("pegrad (default)", sac_pegrad, {"diag_every": 0}))
     print(f"\n[cpu table] obs {obs_dim}, act {act_dim}, batch {batch}, --arch mlp; one critic + one actor step "
@@ -198,9 +196,10 @@ def cpu_table(obs_dim: int, act_dim: int, batch: int, hiddens, threads, iters: i
         for nt in threads:
             torch.set_num_threads(nt)
             fns, ctime = {}, {}
-            modes = ("eager", "compile") + (("asserts",) if asserts else ())
+            modes = ("eager", "compile")
             for name, mod, extra in scripts:
                 for mode in modes:
+                    sac_common.end_compiled()  # the previous mode's steps turned the guards off
                     torch._dynamo.reset()
                     fn = _learner_steps(mod, extra, "mlp", hidden, obs_dim, act_dim, batch, mode)
                     t0 = time.perf_counter()
@@ -377,8 +376,6 @@ def main() -> None:
     p.add_argument("--table", action="store_true", help="the CPU speed table (part 1c) only")
     p.add_argument("--table-hidden", type=int, nargs="+", default=[64, 256])
     p.add_argument("--table-threads", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--table-asserts", action="store_true",
-                   help="the table also times --compile with inductor's default options (its runtime asserts on)")
     p.add_argument("--sps", action="store_true", help="also measure full training-loop SPS of the three scripts")
     p.add_argument("--sps-env", default="cheetah-run")
     p.add_argument("--sps-arch", default="mlp")
@@ -396,8 +393,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, obs {a.obs_dim}, act {a.act_dim}, "
           f"batch {a.batch_size}, hidden {a.hidden_dim}")
     if a.table:
-        cpu_table(a.obs_dim, a.act_dim, a.batch_size, a.table_hidden, a.table_threads, a.iters, a.repeats,
-                  a.table_asserts)
+        cpu_table(a.obs_dim, a.act_dim, a.batch_size, a.table_hidden, a.table_threads, a.iters, a.repeats)
         return
     for arch in a.archs:
         with DEVICE:  # part 1 on the chosen device
