@@ -86,6 +86,9 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """friction / mass / push randomisation in the training simulator"""
     obs_noise: bool = True
     """uniform observation noise in the training simulator"""
+    joint_damping: Optional[float] = None
+    """passive damping of the 12 leg joints (N m s/rad) in the training simulator and the evaluations
+    (None: go2.xml's 2.0; envs.go2.load_model)"""
     demo_path: Optional[str] = None
     """AMP demonstration .npz (default: the one shipped with envs.go2)"""
     # ---- method -----------------------------------------------------------------------------
@@ -452,6 +455,8 @@ def validate(args: Args) -> None:
             lo, hi = getattr(args, f"cmd_start_{k}")
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 run_harness.fail(f"--cmd-start-{k} must be two finite numbers LO HI with LO <= HI, got {lo} {hi}")
+    if args.joint_damping is not None and not (math.isfinite(args.joint_damping) and args.joint_damping >= 0):
+        run_harness.fail(f"--joint-damping must be a finite number >= 0 (N m s/rad), got {args.joint_damping}")
     if not 0 < args.style_eps < 1:
         run_harness.fail(f"--style-eps must be in (0, 1), got {args.style_eps}")
     if min(args.actor_hidden + args.critic_hidden + args.disc_hidden + (1,)) < 1 or \
@@ -472,6 +477,8 @@ def env_options(args: Args) -> dict:
     if args.env_backend == "warp":  # the model variant of the warp backend; evaluations use it too
         from envs.go2 import GPU_MODEL_OPTIONS
         opts["model_options"] = dict(GPU_MODEL_OPTIONS)
+    if args.joint_damping is not None:
+        opts["model_options"] = {**opts.get("model_options", {}), "joint_damping": args.joint_damping}
     return opts
 
 

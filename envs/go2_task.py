@@ -154,12 +154,17 @@ WARP_NJMAX = 96
 
 
 def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = None,
-               ls_iterations: int | None = None, imu_sensors: bool = True) -> mujoco.MjModel:
+               ls_iterations: int | None = None, imu_sensors: bool = True,
+               joint_damping: float | None = None) -> mujoco.MjModel:
     """The Go2 MjModel; ``pd=True`` turns the torque motors into the task's clipped PD servos.
 
     Model options (defaults = go2.xml as written): ``contacts`` one of :data:`CONTACT_SETS`,
     ``iterations`` / ``ls_iterations`` of the constraint solver, ``imu_sensors=False`` drops the
-    IMU sensors, which the task does not read (the accelerometer costs a post-constraint pass)."""
+    IMU sensors, which the task does not read (the accelerometer costs a post-constraint pass),
+    ``joint_damping`` the passive viscous damping of the 12 leg joints in N m s/rad (go2.xml,
+    from Unitree's model via MuJoCo Menagerie: 2.0, four times the PD's Kd of 0.5; legged_gym's
+    URDF robot, whose PD gains the task uses, has none). The applied torque the energy reads is
+    the actuator's PD torque either way: passive damping is not actuator work."""
     if contacts not in CONTACT_SETS:
         raise EnvError(f"unknown contacts {contacts!r}; valid choices: {', '.join(CONTACT_SETS)}")
     if imu_sensors:
@@ -175,6 +180,10 @@ def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = 
         floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         for g in range(m.ngeom):  # collide iff contype & conaffinity: floor 0/1, kept geoms 1/0
             m.geom_contype[g], m.geom_conaffinity[g] = (0, 1) if g == floor else ((1, 0) if g in keep else (0, 0))
+    if joint_damping is not None:
+        if not (np.isfinite(joint_damping) and joint_damping >= 0):
+            raise EnvError(f"joint_damping must be a finite number >= 0, got {joint_damping}")
+        m.dof_damping[6:] = float(joint_damping)  # the leg joints (dofs 0-5 are the free base)
     if iterations is not None:
         m.opt.iterations = int(iterations)
     if ls_iterations is not None:

@@ -168,6 +168,34 @@ def test_curriculum_flag_errors():
         assert needle in str(e.value.code) and "\n" not in str(e.value.code)
 
 
+def test_joint_damping_reaches_the_training_model_and_the_evaluations():
+    """--joint-damping sets the leg joints' passive damping of the training sim, is stored with the
+    env options that the evaluations rebuild the model from, and changes the dynamics."""
+    from envs.go2 import load_model, make_vec_env
+
+    m = load_model(joint_damping=0.1)
+    assert np.all(m.dof_damping[6:] == 0.1) and np.all(m.dof_damping[:6] == load_model().dof_damping[:6])
+    assert np.all(load_model().dof_damping[6:] == 2.0)  # go2.xml as written
+    with pytest.raises(EnvError, match="joint_damping"):
+        load_model(joint_damping=-1.0)
+    args = P.parse_args(["--joint-damping", "0.1"]).args
+    assert P.env_options(args)["model_options"] == {"joint_damping": 0.1}
+    assert "model_options" not in P.env_options(P.parse_args([]).args)
+    swing = {}
+    for d in (None, 0.1):  # the same action pulse: the less damped legs move faster
+        env = make_vec_env(num_envs=1, seed=0, backend="loop", domain_randomization=False, obs_noise=False,
+                           model_options=None if d is None else {"joint_damping": d})
+        env.reset(seed=0)
+        a = np.zeros((1, 12))
+        a[0, 2::3] = 2.0  # the calves
+        obs = env.step(a)[0]
+        swing[d] = np.abs(obs[0, 24:36]).max()
+    assert swing[0.1] > 1.2 * swing[None]
+    with pytest.raises(SystemExit) as e:
+        P.parse_args(["--joint-damping", "-1"])
+    assert "--joint-damping" in str(e.value.code) and "\n" not in str(e.value.code)
+
+
 # ------------------------------------------------------------------------------ the CPU recipe, end to end
 def conf_extra() -> list[str]:
     """The ``extra =`` arguments of scripts/sweeps/go2_cpu.conf (what every run of the recipe gets)."""
