@@ -325,8 +325,9 @@ class SacRunArgs(run_harness.RunArgs):
 
     compile: bool = False
     """torch.compile the critic update, the actor update (each whole: losses, gradients, projection, Adam) and
-    acting. On a 2-core CPU at --arch mlp --hidden-dim 64: 1.6x (sac_lambda) and 2.4x (sac_pegrad) faster updates
-    after 20-60 s of compiling (a first, cold compile up to ~2.5 min): worth it from ~50k steps (docs/benchmarks.md)"""
+    acting. On a 2-core CPU at --arch mlp --hidden-dim 64: 1.9x (sac_lambda) and 2.4x (sac_pegrad) faster updates,
+    2.0x less CPU time per learning step for sac_pegrad's whole loop, after 10-60 s of compiling (a first, cold
+    compile up to ~2.5 min): worth it from ~50k steps (docs/benchmarks.md)"""
     cudagraphs: bool = False
     """CUDA only: capture the (compiled) steps in CUDA graphs and replay them. NOT YET RUN ON A GPU:
     check the losses against a run without it before relying on it"""
