@@ -47,7 +47,9 @@ def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, v_grad: torch.T
     The energy part of the step is ``d_E = step(update) - step(g_R)`` from the same Adam state
     (momentum common to both cancels). ``dLR_energy = g_R . d_E`` and ``dLE_energy = g_E . d_E``
     are the first-order changes of L_R and L_E it causes; ``dLR_task = g_R . step(g_R)`` is the
-    task step's own (negative) change of L_R, the scale to read them against. The shares:
+    task step's own (negative) change of L_R, the scale to read them against, and ``dLE_task = g_E .
+    step(g_R)`` the task step's change of L_E (with Adam's momentum, which carries earlier energy
+    steps): ``dLE_task + dLE_energy`` is the whole update's first-order change of L_E. The shares:
     ``energy_raises_LE`` (``dLE_energy > 0``: the energy step does not descend L_E) and
     ``energy_moves_LR`` (``|dLR_energy| > 0.1 |dLR_task|``). Gradient parts (from
     ``actor_gradients(parts=...)``): ``norm_ge_entropy`` = ||alpha grad log pi||,
@@ -57,11 +59,11 @@ def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, v_grad: torch.T
     d = lambda x, y: (x.double() @ y.double())  # noqa: E731
     d_task = adam_step(opt, params, g_r)
     d_e = adam_step(opt, params, update, v_grad) - d_task
-    dlr_e, dle_e, dlr_t = d(g_r, d_e), d(g_e, d_e), d(g_r, d_task)
+    dlr_e, dle_e, dlr_t, dle_t = d(g_r, d_e), d(g_e, d_e), d(g_r, d_task), d(g_e, d_task)
     h, c = parts["entropy"], parts["energy_critic"]
     nh, nc = d(h, h).sqrt(), d(c, c).sqrt()
     out = {
-        "step_dLR_task": dlr_t, "step_dLR_energy": dlr_e, "step_dLE_energy": dle_e,
+        "step_dLR_task": dlr_t, "step_dLR_energy": dlr_e, "step_dLE_energy": dle_e, "step_dLE_task": dle_t,
         "step_cos_gr_denergy": dlr_e / (d(g_r, g_r).sqrt() * d(d_e, d_e).sqrt()).clamp_min(eps),
         "step_energy_raises_LE": (dle_e > 0).double(),
         "step_energy_moves_LR": (dlr_e.abs() > 0.1 * dlr_t.abs()).double(),

@@ -66,6 +66,8 @@ ROWS = (
     ("dL_R, E step", "pegrad/step_dLR_energy", "first-order change of L_R by the applied energy step"),
     ("dL_R, task step", "pegrad/step_dLR_task", "first-order change of L_R by the applied task step"),
     ("dL_E, E step", "pegrad/step_dLE_energy", "first-order change of L_E by the applied energy step"),
+    ("dL_E, task step", "pegrad/step_dLE_task", "first-order change of L_E by the applied task step (Adam's "
+                                                "momentum included)"),
     ("E step raises L_E", "pegrad/step_energy_raises_LE", "share of updates whose applied energy step raises L_E"),
 )
 

@@ -596,7 +596,8 @@ DIAG_HEAD = ("charts/episodic_energy_per_step", "losses/alpha", "eval/qe_rel_bia
 DIAG_PREFIXES = ("pegrad/", "pcgrad/")
 DIAG_ORDER = ("cos_gr_ge", "norm_gr", "norm_ge", "norm_ge_perp", "rescale_frac", "conflict_frac", "norm_ref",
               "cos_gr_ref", "norm_ge_entropy", "norm_ge_critic", "cos_ge_parts", "step_cos_gr_denergy",
-              "step_energy_raises_LE", "step_energy_moves_LR", "step_dLE_energy", "step_dLR_energy", "step_dLR_task")
+              "step_energy_raises_LE", "step_energy_moves_LR", "step_dLE_energy", "step_dLE_task", "step_dLR_energy",
+              "step_dLR_task")
 DIAG_TAIL = ("charts/SPS",)
 DIAG_HELP = {
     "charts/episodic_energy_per_step": "energy per step of the training episodes (exploration noise included)",
@@ -613,6 +614,7 @@ DIAG_HELP = {
     "step_energy_raises_LE": "share of updates whose applied energy step raises L_E (first order)",
     "step_energy_moves_LR": "share of updates whose applied energy step changes L_R by > 10 % of the task step's change",
     "step_dLE_energy": "first-order change of L_E by the applied energy step",
+    "step_dLE_task": "first-order change of L_E by the applied task step (Adam's momentum included)",
     "step_dLR_energy": "first-order change of L_R by the applied energy step",
     "step_dLR_task": "first-order change of L_R by the applied task step",
     "charts/SPS": "env steps per second",

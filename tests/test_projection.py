@@ -294,3 +294,28 @@ def test_task_ref_ema_is_the_bias_corrected_average():
     bad[0] = float("nan")
     torch.testing.assert_close(sac_pegrad.task_ref_ema(L, bad), expect)
     assert float(L.gr_ema_n) == 2.0
+
+
+def test_step_diagnostics_split_the_update_into_task_and_energy_steps():
+    """``dLE_task + dLE_energy`` is the whole applied step's first-order change of L_E (and the
+    same for L_R), from an Adam state with history: the split loses nothing."""
+    import sac_optim
+
+    torch.manual_seed(0)
+    p = torch.nn.Parameter(torch.randn(7, dtype=torch.float64))
+    opt = torch.optim.Adam([p], lr=1e-3)
+    sac_optim.adam_init(opt)
+    for _ in range(3):  # momentum and second moment with history
+        p.grad = torch.randn(7, dtype=torch.float64)
+        opt.step()
+    g_r, g_e = torch.randn(7, dtype=torch.float64), 50 * torch.randn(7, dtype=torch.float64)
+    update = g_r + 0.3 * torch.randn(7, dtype=torch.float64)
+    parts = {"entropy": torch.randn(7, dtype=torch.float64), "energy_critic": g_e}
+    st = sac_optim.step_diagnostics(opt, [p], g_r, g_e, update, parts)
+    whole = sac_optim.adam_step(opt, [p], update)
+    torch.testing.assert_close(st["step_dLE_task"].double() + st["step_dLE_energy"].double(), g_e @ whole,
+                               rtol=1e-5, atol=1e-9)
+    torch.testing.assert_close(st["step_dLR_task"].double() + st["step_dLR_energy"].double(), g_r @ whole,
+                               rtol=1e-5, atol=1e-9)
+    torch.testing.assert_close(st["step_dLE_task"].double(), g_e @ sac_optim.adam_step(opt, [p], g_r),
+                               rtol=1e-5, atol=1e-9)
