@@ -26,9 +26,9 @@ class ObsNormalizer:
     1/std)`` tensors that every update rewrites in place (the same tensors all run long, so a
     captured step reads the current values). On a GPU the update is tensor ops, no host round
     trip. On a CPU it is numpy on views of the same tensors, the same arithmetic in the same
-    order: about 20 us a step instead of the 0.37 ms that a dozen torch dispatches on a
-    17-element vector cost (measured in a compiled hidden-64 loop; ``tests/test_sac_compile.py``
-    checks that both paths agree bit for bit). The count is a host float (it only grows by the
+    order: 25 us an update instead of the 115 us that a dozen torch dispatches on a 17-element
+    vector cost (one thread, timed alone; ``tests/test_sac_compile.py`` checks that both paths
+    agree bit for bit). The count is a host float (it only grows by the
     batch size). The checkpoint format (numpy arrays, a float count) is the one the scripts
     always wrote.
     """
@@ -281,8 +281,8 @@ class WarmGuards:
 
     On every call of a compiled step, dynamo evaluates its guards: about 250 checks of the
     Learner's tensors (dtype, shape, strides, aliasing) and of the Python values the step read.
-    That costs about 0.2 ms a call at --arch mlp --hidden-dim 64 on one CPU thread, three calls a
-    step. The loop's steps read the same tensors all run (fixed shapes, updated in place) and fixed
+    That costs about 0.1-0.2 ms a call at --arch mlp --hidden-dim 64 on one CPU thread, three calls
+    a step. The loop's steps read the same tensors all run (fixed shapes, updated in place) and fixed
     flags. So once each of the ``n`` wrapped steps has been called once (compiled under its
     guards), :meth:`wrap`'s wrappers turn guard evaluation off for the process with
     ``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``, and :func:`end_compiled` turns it

@@ -28,13 +28,13 @@ import argparse
 import os
 import resource
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+
+from bench_cleanrl import run as run_process  # scripts/ is this script's sys.path[0]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,12 +61,8 @@ def run_once(code: Path, script: str, extra: list[str], a, run_dir: Path, steps:
            *a.script_args, *extra]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(code)}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    wall = run_process(cmd, env, f"{run_dir}.log")  # bench_cleanrl's: a one-line error naming the log
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if p.returncode != 0:
-        raise SystemExit(f"error: {' '.join(cmd)} exited {p.returncode}:\n{p.stderr[-2000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     sps = learning_sps(run_dir, a.learning_starts + a.skip) if steps == a.steps else float("nan")
     return {"sps": sps, "wall": wall, "cpu": cpu}
@@ -98,21 +94,20 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_loop_"))
     print(f"{a.script} --env {a.env} --arch mlp --hidden-dim {a.hidden_dim}, {a.learning_starts} random + "
           f"{a.steps} learning steps, 1 thread; ref = {ref}")
-    try:
-        for r in range(1, a.rounds + 1):
-            for name in a.programs:
-                code, extra = progs[name]
-                out = run_once(code, a.script, extra, a, tmp / f"{name}-{r}")
-                line = (f"round {r} {name:<11} learning steps/s {out['sps']:7.1f}   wall {out['wall']:7.1f} s   "
-                        f"cpu {out['cpu']:7.1f} s")
-                if a.cpu:
-                    short = run_once(code, a.script, extra, a, tmp / f"{name}-{r}-short", steps=a.skip)
-                    out["cpu_ms"] = (out["cpu"] - short["cpu"]) / (a.steps - a.skip) * 1e3
-                    line += f"   learning cpu {out['cpu_ms']:6.2f} ms/step"
-                res[name].append(out)
-                print(line, flush=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    # a program that fails stops the benchmark with a one-line error naming its log, which is kept
+    for r in range(1, a.rounds + 1):
+        for name in a.programs:
+            code, extra = progs[name]
+            out = run_once(code, a.script, extra, a, tmp / f"{name}-{r}")
+            line = (f"round {r} {name:<11} learning steps/s {out['sps']:7.1f}   wall {out['wall']:7.1f} s   "
+                    f"cpu {out['cpu']:7.1f} s")
+            if a.cpu:
+                short = run_once(code, a.script, extra, a, tmp / f"{name}-{r}-short", steps=a.skip)
+                out["cpu_ms"] = (out["cpu"] - short["cpu"]) / (a.steps - a.skip) * 1e3
+                line += f"   learning cpu {out['cpu_ms']:6.2f} ms/step"
+            res[name].append(out)
+            print(line, flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
     print("\nmedian over rounds, and the median of the per-round ratios to ref:")
     for name in a.programs:
         sps = [o["sps"] for o in res[name]]
