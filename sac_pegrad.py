@@ -36,6 +36,7 @@ terminated) max Q_e'(s', a')`` without entropy term (the bonus lives in the soft
 both actor losses), ``s`` the warm-up mean energy per step and Q_e = s * Q_net (every loss in
 the env's energy units); bootstrapping through truncation, not termination; CleanRL/LeanRL's
 delayed actor updates (``policy_frequency`` of them every ``policy_frequency`` steps).
+``--energy-twin mean`` and ``--energy-target-action mean`` are the energy critic's alternatives.
 """
 
 from __future__ import annotations
@@ -116,6 +117,12 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     energy_action: Literal["sample", "mean"] = "sample"
     """the action the energy critic is read at in L_E: `sample` (the paper: the sampled action) or `mean`,
     the deterministic action tanh(mean) that evaluation runs (its gradient reaches the mean only)"""
+    energy_twin: Literal["max", "mean"] = "max"
+    """how the energy twin's two values are combined, in L_E and in the energy target: `max` (pessimistic,
+    as the task twin's min) or `mean` (less overestimation bias when the policy's energy falls)"""
+    energy_target_action: Literal["sample", "mean"] = "sample"
+    """the next action in the energy target: `sample` (SAC's a' ~ pi) or `mean`, tanh(mean(s')), so Q_e
+    predicts the energy of the deterministic policy that evaluation runs"""
     energy_warmup: int = 0
     """ramp the projected energy step in linearly over this many actor updates (0: full size from the first)"""
     projection: Literal["plain", "adam"] = "plain"
@@ -339,9 +346,14 @@ def load_policy(ckpt: dict, device="cpu"):
     return sac_common.load_policy(ckpt, Args, Actor, device)
 
 
+def energy_twin_value(q1: torch.Tensor, q2: torch.Tensor, how: str) -> torch.Tensor:
+    """The energy twin's value: the pessimistic max (default) or the mean (``--energy-twin``)."""
+    return torch.max(q1, q2) if how == "max" else 0.5 * (q1 + q2)
+
+
 def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energy_scale, params,
                     energy_loss: str = "paper", energy_units: str = "raw", parts: dict | None = None,
-                    energy_grad: str = "sample", energy_action: str = "sample"):
+                    energy_grad: str = "sample", energy_action: str = "sample", energy_twin: str = "max"):
     """Exact flat ``g_R = grad L_R`` and ``g_E = grad L_E`` from one actor forward pass.
 
     One sampled action ``a`` and one ``log pi``. The critics see two detached copies
@@ -366,6 +378,8 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
     ``energy_action="mean"``: the energy members read Q_e at the deterministic action
     ``tanh(mean)`` (what evaluation runs) instead of the sampled one; ``c dQ_e/da`` reaches the
     actor through it, so through the mean only. The task members and log pi keep the sample.
+
+    ``energy_twin="mean"``: L_E reads the mean of the two energy members instead of their max.
     """
     if energy_action == "mean":
         a, logp = actor.sample(n_obs)
@@ -377,7 +391,7 @@ def actor_gradients(actor: Actor, qf: Critics, n_obs: torch.Tensor, alpha, energ
     a_r = a.detach().requires_grad_(True)
     a_e = (a_mu if energy_action == "mean" else a).detach().requires_grad_(True)
     q = qf(n_obs, torch.stack([a_r, a_r, a_e, a_e]))
-    q_r, q_e = torch.min(q[0], q[1]), torch.max(q[2], q[3])
+    q_r, q_e = torch.min(q[0], q[1]), energy_twin_value(q[2], q[3], energy_twin)
     dq_r, dq_e = torch.autograd.grad(q_r.sum() + q_e.sum(), [a_r, a_e])
     b = n_obs.shape[0]
     c = energy_scale if energy_units == "raw" else 1.0
@@ -470,10 +484,14 @@ def update_critics(agent: Learner, data: dict, obs_stats) -> dict:
     n_obs, n_next = normalize(data["obs"], obs_stats), normalize(data["next_obs"], obs_stats)
     with torch.no_grad():
         next_a, next_logp = agent.actor.sample(n_next)
-        qt = agent.qf_target(n_next, next_a)
+        if args.energy_target_action == "mean":  # the energy members bootstrap at tanh(mean(s'))
+            a_mu = agent.actor.act(n_next)
+            qt = agent.qf_target(n_next, torch.stack([next_a, next_a, a_mu, a_mu]))
+        else:
+            qt = agent.qf_target(n_next, next_a)
         not_done = 1.0 - data["term"]
         target_r = data["rew"] + args.gamma * not_done * (torch.min(qt[0], qt[1]) - alpha * next_logp)
-        target_e = data["energy"] / energy_scale + args.gamma * not_done * torch.max(qt[2], qt[3])
+        target_e = data["energy"] / energy_scale + args.gamma * not_done * energy_twin_value(qt[2], qt[3], args.energy_twin)
         targets = torch.stack([target_r, target_r, target_e, target_e])
     q = agent.qf(n_obs, data["act"])
     per_member = ((q - targets) ** 2).mean(1)
@@ -505,7 +523,7 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     # ALGO LOGIC: the two actor gradients, Algorithm 1's projection, the step
     g_r, g_e, loss_r, loss_e, logp = actor_gradients(agent.actor, agent.qf, n_obs, agent.alpha_t, agent.energy_scale,
                                                      agent.actor_params, args.energy_loss, args.energy_units, parts, args.energy_grad,
-                                                     args.energy_action)
+                                                     args.energy_action, args.energy_twin)
     precond = adam_precond(agent.actor_optimizer, agent.actor_params, g_r) if args.projection == "adam" else None
     ref = task_ref_ema(agent, g_r) if args.task_ref == "ema" else None
     update, st = pegrad_project(g_r, g_e, precond, ref, cap_by_task=args.energy_cap == "task")

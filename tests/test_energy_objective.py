@@ -317,3 +317,57 @@ def test_second_moment_flag_reaches_the_optimiser(monkeypatch, module):
             tag = "pegrad" if module is sac_pegrad else "pcgrad"
             assert float(seen["v"].norm()) == pytest.approx(float(out[f"{tag}/norm_gr"]), rel=1e-5)
             assert float((seen["update"] - seen["v"]).norm()) > 1e-3 * float(seen["v"].norm())
+
+
+@pytest.mark.parametrize("twin", ["max", "mean"])
+@pytest.mark.parametrize("target_action", ["sample", "mean"])
+def test_energy_twin_and_target_action_set_the_energy_target(twin, target_action):
+    """--energy-twin / --energy-target-action: the energy members' TD loss is against
+    e/s + gamma (1 - term) twin(Q_e'(s', a')) with twin = max or mean and a' the sampled next action
+    or tanh(mean(s')); the task members' target is untouched (SAC's, at the sampled a')."""
+    from tests.test_sac_compile import built
+
+    args, L, rb, stats = built(sac_pegrad, "mlp", True, energy_twin=twin, energy_target_action=target_action)
+    batch = {k: v.clone() for k, v in rb.sample(args.batch_size).items()}
+    n_obs, n_next = sac_common.normalize(batch["obs"], stats), sac_common.normalize(batch["next_obs"], stats)
+    with torch.no_grad():
+        q = L.qf(n_obs, batch["act"])
+        torch.manual_seed(3)
+        next_a, next_logp = L.actor.sample(n_next)
+        qt_s = L.qf_target(n_next, next_a)
+        qt_m = L.qf_target(n_next, L.actor.act(n_next))
+    def bootstrap(w, t):  # the energy twin's value at s' for each setting
+        qt = qt_m if t == "mean" else qt_s
+        return torch.max(qt[2], qt[3]) if w == "max" else 0.5 * (qt[2] + qt[3])
+
+    e_next = bootstrap(twin, target_action)
+    nd, s = 1.0 - batch["term"], L.energy_scale
+    target_e = batch["energy"] / s + args.gamma * nd * e_next
+    target_r = batch["rew"] + args.gamma * nd * (torch.min(qt_s[0], qt_s[1]) - L.alpha_t * next_logp)
+    torch.manual_seed(3)
+    out = sac_pegrad.update_critics(L, batch, stats)
+    assert float(out["losses/qfe1_loss"]) == pytest.approx(float(((q[2] - target_e) ** 2).mean()), rel=1e-5)
+    assert float(out["losses/qfe2_loss"]) == pytest.approx(float(((q[3] - target_e) ** 2).mean()), rel=1e-5)
+    assert float(out["losses/qf1_loss"]) == pytest.approx(float(((q[0] - target_r) ** 2).mean()), rel=1e-5)
+    # the four settings give four different energy targets (a dead flag would pass the checks above)
+    for w in ("max", "mean"):
+        for t in ("sample", "mean"):
+            if (w, t) != (twin, target_action):
+                assert float((bootstrap(w, t) - e_next).abs().max()) > 1e-6
+
+
+def test_energy_twin_mean_is_autograd_of_its_loss():
+    """--energy-twin mean: g_E is autograd of L_E = E[alpha log pi + s (Q_e1 + Q_e2) / 2], not of the max."""
+    actor, qf = agent(sac_pegrad, "simba")
+    x, params = real_minibatch(), list(actor.parameters())
+    alpha, s = 0.2, 3.7
+    torch.manual_seed(1)
+    g_r, g_e, *_ = sac_pegrad.actor_gradients(actor, qf, x, alpha, s, params, "paper", "raw", energy_twin="mean")
+    torch.manual_seed(1)
+    g_e_max = sac_pegrad.actor_gradients(actor, qf, x, alpha, s, params, "paper", "raw")[1]
+    torch.manual_seed(1)
+    a, logp = actor.sample(x)
+    q = qf(x, a)
+    l_e = s * (0.5 * (q[2] + q[3])).mean() + alpha * logp.mean()
+    torch.testing.assert_close(g_e, flat_grad(l_e, params), rtol=1e-10, atol=1e-12)
+    assert float((g_e - g_e_max).norm()) > 1e-6 * float(g_e.norm())
