@@ -57,10 +57,13 @@ def _policy_module(ckpt: dict):
     return importlib.import_module(ckpt["script"]).load_policy(ckpt).module.cpu().eval()
 
 
-def deployment_spec() -> dict:
-    """The Go2 task's deployment constants, from envs/go2.py."""
+def deployment_spec(model_options: dict | None = None) -> dict:
+    """The Go2 task's deployment constants, from envs/go2.py; ``model_options`` (a checkpoint's
+    ``env_options["model_options"]``) may change ``kp`` (a run with ``--kp``)."""
     def arr(x):
         return np.asarray(x, dtype=np.float64).tolist()
+    mo = model_options if isinstance(model_options, dict) else {}
+    kp = go2.KP if mo.get("kp") is None else mo["kp"]
 
     return {
         "obs_dim": go2.OBS_DIM, "act_dim": go2.ACT_DIM,
@@ -68,7 +71,7 @@ def deployment_spec() -> dict:
                        for n, sl, k in go2.OBS_LAYOUT],
         "obs_scales": {k: arr(v) for k, v in go2.OBS_SCALES.items()},
         "joint_order": list(go2.JOINT_NAMES),
-        "default_dof_pos": arr(go2.DEFAULT_DOF_POS), "kp": float(go2.KP), "kd": float(go2.KD),
+        "default_dof_pos": arr(go2.DEFAULT_DOF_POS), "kp": float(kp), "kd": float(go2.KD),
         "action_scale": float(go2.ACTION_SCALE), "action_clip": float(go2.ACTION_CLIP),
         "torque_limits": arr(go2.TORQUE_LIMITS), "dt": float(go2.DT),
         "control": "q_target = default_dof_pos + action_scale * clip(action, +-action_clip); "
@@ -86,7 +89,7 @@ def export_policy(ckpt: dict, out_dir: str) -> dict:
                       output_names=["action"], dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}},
                       dynamo=False)
     meta = {"script": ckpt["script"], "env_id": ckpt["env_id"], "global_step": int(ckpt["global_step"]),
-            "method": ckpt["args"].get("method"), **deployment_spec(), "normaliser_included": True,
+            "method": ckpt["args"].get("method"), **deployment_spec((ckpt.get("env_options") or {}).get("model_options")), "normaliser_included": True,
             "files": {"torchscript": "policy.pt", "onnx": "policy.onnx"}}  # relative to the export dir
     with open(os.path.join(out_dir, "policy.json"), "w") as f:
         json.dump(meta, f, indent=2)

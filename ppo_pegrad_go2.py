@@ -89,6 +89,9 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     joint_damping: Optional[float] = None
     """passive damping of the 12 leg joints (N m s/rad) in the training simulator and the evaluations
     (None: go2.xml's 2.0; envs.go2.load_model)"""
+    kp: Optional[float] = None
+    """the PD servos' proportional gain (N m/rad) in the training simulator and the evaluations
+    (None: the task's 20, legged_gym's; Kd stays 0.5; envs.go2.load_model)"""
     demo_path: Optional[str] = None
     """AMP demonstration .npz (default: the one shipped with envs.go2)"""
     # ---- method -----------------------------------------------------------------------------
@@ -457,6 +460,8 @@ def validate(args: Args) -> None:
                 run_harness.fail(f"--cmd-start-{k} must be two finite numbers LO HI with LO <= HI, got {lo} {hi}")
     if args.joint_damping is not None and not (math.isfinite(args.joint_damping) and args.joint_damping >= 0):
         run_harness.fail(f"--joint-damping must be a finite number >= 0 (N m s/rad), got {args.joint_damping}")
+    if args.kp is not None and not (math.isfinite(args.kp) and args.kp > 0):
+        run_harness.fail(f"--kp must be a finite number > 0 (N m/rad), got {args.kp}")
     if not 0 < args.style_eps < 1:
         run_harness.fail(f"--style-eps must be in (0, 1), got {args.style_eps}")
     if min(args.actor_hidden + args.critic_hidden + args.disc_hidden + (1,)) < 1 or \
@@ -479,6 +484,8 @@ def env_options(args: Args) -> dict:
         opts["model_options"] = dict(GPU_MODEL_OPTIONS)
     if args.joint_damping is not None:
         opts["model_options"] = {**opts.get("model_options", {}), "joint_damping": args.joint_damping}
+    if args.kp is not None:
+        opts["model_options"] = {**opts.get("model_options", {}), "kp": args.kp}
     return opts
 
 

@@ -449,6 +449,7 @@ class Go2VecEnv(Go2VecEnvBase):
         self._task = _SaWTask(num_envs, seed, energy, energy_weights, fixed_command, domain_randomization,
                               obs_noise, backend, num_threads, model_options=model_options)
         super().__init__(self._task.n, self._task.energy_mode, backend)
+        self.kp = float(self._task.sim.base_model.actuator_gainprm[0, 0])  # KP unless model_options' kp
 
     @property
     def commands(self) -> np.ndarray:
@@ -611,7 +612,7 @@ class Go2SaWEnv(gym.Env):
         self._needs_reset = True
         self.spec_id = "go2-saw"
         self.dt = DT
-        self.kp, self.kd, self.action_scale = KP, KD, ACTION_SCALE
+        self.kp, self.kd, self.action_scale = float(self.sim.base_model.actuator_gainprm[0, 0]), KD, ACTION_SCALE
         self.default_dof_pos = DEFAULT_DOF_POS.copy()
         self.torque_limits = TORQUE_LIMITS.copy()
         self.obs_scales = dict(OBS_SCALES)

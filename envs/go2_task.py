@@ -155,7 +155,7 @@ WARP_NJMAX = 96
 
 def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = None,
                ls_iterations: int | None = None, imu_sensors: bool = True,
-               joint_damping: float | None = None) -> mujoco.MjModel:
+               joint_damping: float | None = None, kp: float | None = None) -> mujoco.MjModel:
     """The Go2 MjModel; ``pd=True`` turns the torque motors into the task's clipped PD servos.
 
     Model options (defaults = go2.xml as written): ``contacts`` one of :data:`CONTACT_SETS`,
@@ -163,8 +163,9 @@ def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = 
     IMU sensors, which the task does not read (the accelerometer costs a post-constraint pass),
     ``joint_damping`` the passive viscous damping of the 12 leg joints in N m s/rad (go2.xml,
     from Unitree's model via MuJoCo Menagerie: 2.0, four times the PD's Kd of 0.5; legged_gym's
-    URDF robot, whose PD gains the task uses, has none). The applied torque the energy reads is
-    the actuator's PD torque either way: passive damping is not actuator work."""
+    URDF robot, whose PD gains the task uses, has none), ``kp`` the PD servos' proportional gain
+    (N m/rad; None: ``KP`` = 20, the task's; Kd stays ``KD``). The applied torque the energy reads
+    is the actuator's PD torque either way: passive damping is not actuator work."""
     if contacts not in CONTACT_SETS:
         raise EnvError(f"unknown contacts {contacts!r}; valid choices: {', '.join(CONTACT_SETS)}")
     if imu_sensors:
@@ -184,6 +185,8 @@ def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = 
         if not (np.isfinite(joint_damping) and joint_damping >= 0):
             raise EnvError(f"joint_damping must be a finite number >= 0, got {joint_damping}")
         m.dof_damping[6:] = float(joint_damping)  # the leg joints (dofs 0-5 are the free base)
+    if kp is not None and not (np.isfinite(kp) and kp > 0):
+        raise EnvError(f"kp must be a finite number > 0, got {kp}")
     if iterations is not None:
         m.opt.iterations = int(iterations)
     if ls_iterations is not None:
@@ -194,10 +197,11 @@ def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = 
             raise RuntimeError("go2.xml torque limits differ from TORQUE_LIMITS")
         m.actuator_gaintype[:] = mujoco.mjtGain.mjGAIN_FIXED
         m.actuator_gainprm[:] = 0.0
-        m.actuator_gainprm[:, 0] = KP
+        gain = KP if kp is None else float(kp)
+        m.actuator_gainprm[:, 0] = gain
         m.actuator_biastype[:] = mujoco.mjtBias.mjBIAS_AFFINE
         m.actuator_biasprm[:] = 0.0
-        m.actuator_biasprm[:, 1] = -KP
+        m.actuator_biasprm[:, 1] = -gain
         m.actuator_biasprm[:, 2] = -KD
         m.actuator_forcerange[:, 0] = -limits
         m.actuator_forcerange[:, 1] = limits

@@ -366,6 +366,7 @@ class Go2WarpVecEnv(go2_task.Go2VecEnvBase):
         self.domain_randomization = bool(domain_randomization)
         self.obs_noise = bool(obs_noise)
         self.sim = WarpSim(n, device, model_options, self.domain_randomization, w, graph=graph)
+        self.kp = float(self.sim.mjm.actuator_gainprm[0, 0])  # KP unless model_options' kp
         self.device = dev = self.sim.device
         f32 = dict(dtype=torch.float32, device=dev)
         self.fixed_command = None if fc is None else torch.as_tensor(fc, **f32)

@@ -196,6 +196,39 @@ def test_joint_damping_reaches_the_training_model_and_the_evaluations():
     assert "--joint-damping" in str(e.value.code) and "\n" not in str(e.value.code)
 
 
+def test_kp_reaches_the_training_model_the_evaluations_and_the_export():
+    """--kp sets the PD servos' gain of the training sim (default: the task's 20), is stored with the
+    env options that the evaluations rebuild the model from, changes the torque of the same action,
+    and is what the env and the exported policy's spec report."""
+    import export_policy
+    from envs.go2 import KP, load_model, make_vec_env
+
+    assert KP == 20.0 and P.parse_args([]).args.kp is None
+    m = load_model(kp=80.0)
+    assert np.all(m.actuator_gainprm[:, 0] == 80.0) and np.all(m.actuator_biasprm[:, 1] == -80.0)
+    assert np.all(m.actuator_biasprm[:, 2] == -0.5)  # Kd stays
+    assert np.all(load_model().actuator_gainprm[:, 0] == 20.0)
+    with pytest.raises(EnvError, match="kp"):
+        load_model(kp=0.0)
+    args = P.parse_args(["--kp", "80", "--joint-damping", "0.1"]).args
+    assert P.env_options(args)["model_options"] == {"joint_damping": 0.1, "kp": 80.0}
+    tau = {}
+    for kp in (None, 80.0):  # the same action, the same state: 4x the PD torque
+        env = make_vec_env(num_envs=1, seed=0, backend="loop", domain_randomization=False, obs_noise=False,
+                           model_options=None if kp is None else {"kp": kp})
+        assert env.kp == (20.0 if kp is None else 80.0)
+        env.reset(seed=0)
+        a = np.zeros((1, 12))
+        a[0, 2::3] = 0.4  # 0.1 rad on the calves
+        tau[kp] = env.step(a)[4]["energy_abs_torque"][0]
+    assert tau[80.0] > 1.5 * tau[None]
+    assert export_policy.deployment_spec()["kp"] == 20.0
+    assert export_policy.deployment_spec(P.env_options(args)["model_options"])["kp"] == 80.0
+    with pytest.raises(SystemExit) as e:
+        P.parse_args(["--kp", "-1"])
+    assert "--kp" in str(e.value.code) and "\n" not in str(e.value.code)
+
+
 # ------------------------------------------------------------------------------ the CPU recipe, end to end
 def conf_extra() -> list[str]:
     """The ``extra =`` arguments of scripts/sweeps/go2_cpu.conf (what every run of the recipe gets)."""
