@@ -355,17 +355,29 @@ def main(args: Args | run_harness.Cli) -> None:
     # the updates read the normaliser's statistics and the sampled batch, tensors both rewritten in place
     obs_stats, data = obs_rms.torch_stats(), rb.batch
     policy = lambda o: agent.actor.sample(normalize(o.unsqueeze(0), obs_stats))[0][0]  # noqa: E731  (acting)
-    critic_update = lambda: update_critics(agent, data, obs_stats)  # noqa: E731
+
+    def critic_step(polyak: bool) -> dict:
+        """The critics' TD step, then (``polyak``) the target networks' Polyak step: one graph with
+        --compile. No actor update reads the targets, so their step may come before the actor's."""
+        out = update_critics(agent, data, obs_stats)
+        if polyak:
+            with torch.no_grad():
+                torch._foreach_lerp_(agent.target_params, agent.q_params, args.tau)
+        return out
+
+    critic_update = lambda: critic_step(True)  # noqa: E731  (every target_network_frequency steps)
+    critic_update_only = lambda: critic_step(False)  # noqa: E731  (the steps between)
     actor_update = lambda: update_actor(agent, data, obs_stats)  # noqa: E731
     if args.compile:  # each update one graph (losses, gradients, projection, Adam), and acting
         torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
         # dynamo checks each step's guards until every step has compiled once, then no more
-        warm = sac_common.WarmGuards(3)
-        policy, critic_update, actor_update = (
+        warm = sac_common.WarmGuards(3 + (args.target_network_frequency > 1))
+        policy, critic_update, critic_update_only, actor_update = (
             warm.wrap(torch.compile(f, fullgraph=True))
-            for f in (policy, critic_update, actor_update))
+            for f in (policy, critic_update, critic_update_only, actor_update))
     if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
-        critic_update, actor_update = (sac_common.CudaGraphStep(f) for f in (critic_update, actor_update))
+        critic_update, critic_update_only, actor_update = (
+            sac_common.CudaGraphStep(f) for f in (critic_update, critic_update_only, actor_update))
 
     start_time, logs, diag = time.time(), {}, {}
     for global_step in range(run_state["global_step"], args.total_timesteps):
@@ -384,19 +396,17 @@ def main(args: Args | run_harness.Cli) -> None:
         rb.add(obs, next_obs, action, reward, info["energy"], float(terminated))
         obs = env.reset()[0] if terminated or truncated else next_obs
 
-        # ALGO LOGIC: a critic update every env step, delayed actor updates, target networks
+        # ALGO LOGIC: a critic update (and the target networks' step) every env step, delayed actor updates
         if global_step >= args.learning_starts:
             if run_state["energy_scale"] is None:  # s, fixed once: the warm-up's mean energy per step
                 run_state["energy_scale"] = max(float(rb.column("energy")[:rb.size].mean()), 1e-6)
                 agent.energy_scale.fill_(run_state["energy_scale"])
             rb.sample(args.batch_size)  # into `data`
-            logs.update(critic_update())
+            polyak = global_step % args.target_network_frequency == 0  # the targets step with the critics
+            logs.update((critic_update if polyak else critic_update_only)())
             if global_step % args.policy_frequency == 0:
                 for _ in range(args.policy_frequency):
                     logs.update(actor_update())
-            if global_step % args.target_network_frequency == 0:
-                with torch.no_grad():
-                    torch._foreach_lerp_(agent.target_params, agent.q_params, args.tau)
             if progress.phase != "learning":  # after the first updates, so a --compile run's estimate leaves out the compile
                 progress.mark("learning")
             if global_step % args.log_every == 0:

@@ -79,14 +79,20 @@ def timeit(fn, iters: int) -> float:
 
 
 def script_updates(mod, args, L, rb, stats):
-    """``critic()`` (sample a batch, then the critic update) and ``actor()`` (the actor update, no
-    diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` (guards checked on the
+    """``critic()`` (sample a batch, then the critic update and the target networks' Polyak step)
+    and ``actor()`` (the actor update, no diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` (guards checked on the
     first calls, then off: ``sac_common.WarmGuards``; the caller ends with ``sac_common.end_compiled()``)
     and ``--cudagraphs``."""
     import sac_common
 
     data = rb.batch
-    critic_update = lambda: mod.update_critics(L, data, stats)  # noqa: E731
+
+    def critic_update():  # the scripts' critic step at target_network_frequency 1 (their default)
+        out = mod.update_critics(L, data, stats)
+        with torch.no_grad():
+            torch._foreach_lerp_(L.target_params, L.q_params, args.tau)
+        return out
+
     actor_update = ((lambda: mod.update_actor(L, data, stats)) if mod is sac_lambda  # noqa: E731
                     else (lambda: mod.update_actor(L, data, stats, diagnose=False)))
     if args.compile:

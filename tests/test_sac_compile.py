@@ -82,18 +82,19 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     assert int(L.skipped) == 0
 
 
-@pytest.mark.parametrize("name", ["sac_pegrad", "sac_pcgrad", "sac_lambda"])
-def test_forty_training_steps_do_not_recompile(name, tmp_path, monkeypatch):
+@pytest.mark.parametrize("name,target_every", [("sac_pegrad", 1), ("sac_pcgrad", 1), ("sac_lambda", 1), ("sac_pegrad", 2)])
+def test_forty_training_steps_do_not_recompile(name, target_every, tmp_path, monkeypatch):
     """The buffer grows, alpha is tuned, the energy scale is set, diagnostics come and go: no
     guard of any compiled step ever fails. This is what lets ``sac_common.WarmGuards`` stop
-    checking the guards once every step has compiled; here they stay on to catch a recompile."""
+    checking the guards once every step has compiled; here they stay on to catch a recompile.
+    With ``target_network_frequency`` 2 the critic step without the targets' step compiles too."""
     real = torch.compile
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, fullgraph=kw["fullgraph"], backend="eager"))
     monkeypatch.setattr(sac_common.WarmGuards, "enabled", False)
     torch._dynamo.reset()
     torch._dynamo.config.trace_autograd_ops = True
     mod = SCRIPTS[name]
-    cfg = {**TINY, "learning_starts": 100, "total_timesteps": 140, "log_every": 5}
+    cfg = {**TINY, "learning_starts": 100, "total_timesteps": 140, "log_every": 5, "target_network_frequency": target_every}
     cfg.update({"lam": 0.1} if mod is sac_lambda else {"diag_every": 3})
     with torch._dynamo.config.patch(error_on_recompile=True):  # (monkeypatch's undo deletes the option)
         mod.main(mod.Args(**cfg, compile=True, run_dir=str(tmp_path)))
