@@ -3,6 +3,7 @@
     python scripts/go2_replay_demo.py                       # the table: 8 robots, 20 s, DR off and on
     python scripts/go2_replay_demo.py --robots 4 --seconds 10 --json out.json
     python scripts/go2_replay_demo.py --joint-damping 0.1   # the same on a changed model (or --kp 80)
+    python scripts/go2_replay_demo.py --policy RUN/checkpoints/policy_983040.pt --modes stand --blend ''
 
 Plays the AMP demonstration trot (``envs/assets/go2/go2_demos.npz``, clip ``walk_0.50``, made by
 ``scripts/make_go2_demos.py``) through the env's *action interface*: PD targets = default pose +
@@ -17,7 +18,8 @@ so each is something a policy could output:
 * ``generator``  make_go2_demos.py's own controller: q_ref of the trot generator (its IK of the
                  foot trajectories, its speed integrator fed by the observed base velocity) plus
                  the same feedback: the controller that recorded the demos;
-* ``generator_nofb`` the generator's q_ref (and speed integrator) as PD targets, no feedback.
+* ``generator_nofb`` the generator's q_ref (and speed integrator) as PD targets, no feedback;
+* ``policy``     with ``--policy CKPT``: a trained checkpoint's deterministic policy, scored alike.
 
 The demo clip is 8 s with a 1 s ramp from standing; longer episodes loop its steady part (frames
 50-400 = 20 gait periods of 0.35 s, so the phase is continuous). Per controller and setting
@@ -25,7 +27,8 @@ The demo clip is 8 s with a 1 s ramp from standing; longer episodes loop its ste
 over one episode of ``seconds``: falls, distance, mean forward speed after the ramp, the tracking
 term exp(-|v_cmd - v|^2 / 0.25), the task reward per step and each reward term per step (weighted,
 x dt: ``charts/reward_terms/<term>`` of ppo_pegrad_go2.py), the task return of the episode, sum|tau|
-per step and the action's size; the path from standing to the generator (its actions scaled by
+per step, the action's size and the fraction of steps each foot is on the floor (the env's
+filtered contact; a trot: about 0.5 each, a shuffle: two feet at 1); the path from standing to the generator (its actions scaled by
 0 ... 1: does a half-learnt trot score above standing?); then the walking protocol (envs.go2_protocols.walking: nominal
 robot, no noise) on each controller. The AMP style reward needs a trained discriminator and is not
 scored here.
@@ -120,13 +123,19 @@ class Replay:
 
 def run_episode(mode: str, robots: int = 8, seconds: float = 20.0, seed: int = 0, randomize: bool = False,
                 frames: np.ndarray | None = None, model_options: dict | None = None, record: bool = False,
-                blend: float = 1.0) -> dict:
-    """One episode of ``robots`` robots under the command (0.5, 0, 0); a robot that falls is not
-    measured after its fall. Returns the means over robots (per step: over the steps before a fall)."""
+                blend: float = 1.0, policy=None, command=COMMAND) -> dict:
+    """One episode of ``robots`` robots under ``command`` (default (0.5, 0, 0)); a robot that falls is not
+    measured after its fall. Returns the means over robots (per step: over the steps before a fall).
+    ``mode="policy"`` runs ``policy(obs (N, 48) float32) -> actions (N, 12)`` (e.g. a checkpoint's)."""
     frames = demo_clip() if frames is None else frames
-    venv = go2.Go2VecEnv(num_envs=robots, seed=seed, fixed_command=COMMAND, domain_randomization=randomize,
+    venv = go2.Go2VecEnv(num_envs=robots, seed=seed, fixed_command=command, domain_randomization=randomize,
                          obs_noise=randomize, backend="rollout", num_threads=1, model_options=model_options)
-    pol = Replay(mode, frames, robots, blend=blend)
+    if mode == "policy":
+        if policy is None:
+            raise ValueError("mode 'policy' needs a policy")
+        pol = lambda o: blend * np.asarray(policy(np.asarray(o, np.float32)), np.float64)  # noqa: E731
+    else:
+        pol = Replay(mode, frames, robots, blend=blend)
     obs, _ = venv.reset()
     steps = int(round(seconds / go2.DT))
     alive = np.ones(robots, bool)
@@ -135,6 +144,7 @@ def run_episode(mode: str, robots: int = 8, seconds: float = 20.0, seed: int = 0
     x0 = venv.base_pos()[:, 0].copy()
     x_end = x0.copy()
     sums = {k: np.zeros(robots) for k in TERMS + ("task", "track", "tau", "abs_a", "clipped", "wz2")}
+    contact = np.zeros((robots, 4))                    # steps with each foot on the floor (FL FR RL RR)
     vx_sum, vx_n = np.zeros(robots), np.zeros(robots)
     a_max = 0.0
     trace = []
@@ -151,6 +161,7 @@ def run_episode(mode: str, robots: int = 8, seconds: float = 20.0, seed: int = 0
         sums["tau"] += np.where(m, info["energy_abs_torque"], 0.0)
         wz = obs[:, 5] / go2.OBS_SCALES["ang_vel"]      # after the step (a reset robot: not counted)
         sums["wz2"] += np.where(m & ~trunc, wz * wz, 0.0)
+        contact += (m & ~trunc)[:, None] * venv._task.last_contact
         sums["abs_a"] += np.where(m, np.abs(a).mean(axis=1), 0.0)
         sums["clipped"] += np.where(m, (np.abs(a) > go2.ACTION_CLIP).mean(axis=1), 0.0)
         a_max = max(a_max, float(np.abs(a[m]).max()) if m.any() else 0.0)
@@ -181,6 +192,7 @@ def run_episode(mode: str, robots: int = 8, seconds: float = 20.0, seed: int = 0
            "mean_abs_action": float(np.mean(sums["abs_a"] / c)), "max_abs_action": a_max,
            "clipped_frac": float(np.mean(sums["clipped"] / c)),
            "yaw_rate_rms": float(np.sqrt(np.mean(sums["wz2"] / c))),
+           "duty_factor": [float(x) for x in (contact / c[:, None]).mean(axis=0)],  # FL FR RL RR
            "terms": {k: float(np.mean(sums[k] / c)) for k in TERMS}}
     if record:
         out["trace"] = trace
@@ -188,22 +200,34 @@ def run_episode(mode: str, robots: int = 8, seconds: float = 20.0, seed: int = 0
 
 
 def run_protocol(mode: str, robots: int = 8, seed: int = 1, frames: np.ndarray | None = None,
-                 model_options: dict | None = None) -> dict:
+                 model_options: dict | None = None, policy=None) -> dict:
     """The walking protocol (envs.go2_protocols.walking, its seed as in run_protocols) on a controller."""
     frames = demo_clip() if frames is None else frames
     cfg = ProtocolConfig(robots=robots, model_options=model_options)
-    return walking(Replay(mode, frames, robots), cfg, seed)
+    return walking(policy if mode == "policy" else Replay(mode, frames, robots), cfg, seed)
+
+
+def load_checkpoint_policy(path: str):
+    """(policy, model_options) of a checkpoint of ppo_pegrad_go2.py (its deterministic policy and the
+    model it was trained in), as scripts/evaluate.py loads it."""
+    import importlib
+
+    import torch
+
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    policy = importlib.import_module(ckpt["script"]).load_policy(ckpt)
+    return policy, (ckpt.get("env_options") or {}).get("model_options")
 
 
 def fmt_table(rows: list[dict]) -> str:
     head = ("| controller | DR + noise | falls | dist (m) | speed (m/s) | tracking | task r/step | task return | "
-            "Σ|τ|/step | mean \\|a\\| | max \\|a\\| | " + " | ".join(TERMS) + " |")
-    lines = [head, "|" + "---|" * (12 + len(TERMS))]
+            "Σ|τ|/step | mean \\|a\\| | max \\|a\\| | feet on floor (FL FR RL RR) | " + " | ".join(TERMS) + " |")
+    lines = [head, "|" + "---|" * (13 + len(TERMS))]
     for r in rows:
         lines.append(f"| {r['mode']} | {'on' if r['randomize'] else 'off'} | {r['falls']}/{r['robots']} | "
                      f"{r['distance_m']:.2f} | {r['speed_mps']:.3f} | {r['tracking']:.3f} | {r['task_per_step']:.4f} | "
                      f"{r['task_return']:.2f} | {r['sum_abs_tau']:.1f} | {r['mean_abs_action']:.2f} | "
-                     f"{r['max_abs_action']:.1f} | " + " | ".join(f"{r['terms'][k]:+.5f}" for k in TERMS) + " |")
+                     f"{r['max_abs_action']:.1f} | {' '.join(f'{x:.2f}' for x in r['duty_factor'])} | " + " | ".join(f"{r['terms'][k]:+.5f}" for k in TERMS) + " |")
     return "\n".join(lines)
 
 
@@ -213,21 +237,31 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=20.0, help="episode length (the training episode: 20 s)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--command", default=",".join(str(c) for c in COMMAND),
+                    help="vx,vy,wz of the episodes (the walking protocol's 0.5,0,0; the protocol keeps its own)")
     ap.add_argument("--joint-damping", type=float, default=None, help="envs.go2.load_model joint_damping")
     ap.add_argument("--kp", type=float, default=None, help="envs.go2.load_model kp (the PD gain; task: 20)")
     ap.add_argument("--blend", default="0,0.25,0.5,0.75,1",
                     help="the path from standing to --blend-mode: its actions x each factor (DR off); '' skips it")
     ap.add_argument("--blend-mode", default="generator", choices=MODES)
+    ap.add_argument("--policy", default=None, help="a ppo_pegrad_go2.py checkpoint (policy_STEP.pt, last.pt): "
+                    "one more controller, 'policy', in its own model (its --kp/--joint-damping) unless given here")
     ap.add_argument("--no-protocol", action="store_true", help="skip the walking protocol")
     ap.add_argument("--json", default=None, help="write every number here")
     args = ap.parse_args(argv)
     modes = [m for m in args.modes.split(",") if m]
     opts = {k: v for k, v in (("joint_damping", args.joint_damping), ("kp", args.kp)) if v is not None} or None
+    policy = None
+    if args.policy:
+        policy, ck_opts = load_checkpoint_policy(args.policy)
+        opts = opts if opts is not None else ck_opts
+        modes.append("policy")
     frames = demo_clip()
-    rows = [run_episode(m, args.robots, args.seconds, args.seed, dr, frames, opts)
+    command = tuple(float(c) for c in args.command.split(","))
+    rows = [run_episode(m, args.robots, args.seconds, args.seed, dr, frames, opts, policy=policy, command=command)
             for dr in (False, True) for m in modes]
-    print(f"command {COMMAND} m/s, {args.robots} robots, {args.seconds:g} s episodes, seed {args.seed}"
-          + (f", model options {opts}" if opts else ""))
+    print(f"command {command} m/s, {args.robots} robots, {args.seconds:g} s episodes, seed {args.seed}"
+          + (f", model options {opts}" if opts else "") + (f", policy {args.policy}" if args.policy else ""))
     print(fmt_table(rows))
     path = []
     if args.blend:
@@ -249,7 +283,7 @@ def main(argv=None):
         print("| controller | success | no fall | dist (m) | speed err | Σ|τ|/step |")
         print("|---|---|---|---|---|---|")
         for m in modes:
-            p = prot[m] = run_protocol(m, args.robots, args.seed + 1, frames, opts)
+            p = prot[m] = run_protocol(m, args.robots, args.seed + 1, frames, opts, policy)
             print(f"| {m} | {p['walk/success']:.2f} | {p['walk/no_fall']:.2f} | {p['walk/distance']:.2f} | "
                   f"{p['walk/speed_error']:.3f} | {p['walk/torque']:.1f} |")
     if args.json:

@@ -60,3 +60,22 @@ def test_generator_controller_moves_forward(frames):
     """The generator's controller (the one that recorded the demos) walks off within 1.6 s."""
     out = R.run_episode("generator", robots=1, seconds=1.6, frames=frames)
     assert out["falls"] == 0 and out["distance_m"] > 0.2 and out["speed_mps"] > 0.2
+
+
+def test_a_policy_is_scored_like_a_controller(frames):
+    """mode "policy": a callable on float32 observations; the zero policy is the standing controller,
+    and standing keeps all four feet on the floor."""
+    seen = []
+
+    def zero(obs):
+        seen.append(obs.dtype)
+        return np.zeros((obs.shape[0], 12), np.float32)
+
+    a = R.run_episode("policy", robots=2, seconds=1.0, frames=frames, policy=zero)
+    b = R.run_episode("stand", robots=2, seconds=1.0, frames=frames)
+    assert seen and all(d == np.float32 for d in seen)
+    for k in ("distance_m", "tracking", "task_per_step", "sum_abs_tau"):
+        assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12)
+    assert min(b["duty_factor"]) > 0.9  # on the floor from the landing on (the start drops it 2 cm)
+    with pytest.raises(ValueError, match="needs a policy"):
+        R.run_episode("policy", robots=1, seconds=0.04, frames=frames)
