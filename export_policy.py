@@ -62,8 +62,7 @@ def deployment_spec(model_options: dict | None = None) -> dict:
     ``env_options["model_options"]``) may change ``kp`` (a run with ``--kp``)."""
     def arr(x):
         return np.asarray(x, dtype=np.float64).tolist()
-    mo = model_options if isinstance(model_options, dict) else {}
-    kp = go2.KP if mo.get("kp") is None else mo["kp"]
+    kp = go2.pd_kp((model_options or {}).get("kp"))
 
     return {
         "obs_dim": go2.OBS_DIM, "act_dim": go2.ACT_DIM,
@@ -89,7 +88,8 @@ def export_policy(ckpt: dict, out_dir: str) -> dict:
                       output_names=["action"], dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}},
                       dynamo=False)
     meta = {"script": ckpt["script"], "env_id": ckpt["env_id"], "global_step": int(ckpt["global_step"]),
-            "method": ckpt["args"].get("method"), **deployment_spec((ckpt.get("env_options") or {}).get("model_options")), "normaliser_included": True,
+            "method": ckpt["args"].get("method"),
+            **deployment_spec((ckpt.get("env_options") or {}).get("model_options")), "normaliser_included": True,
             "files": {"torchscript": "policy.pt", "onnx": "policy.onnx"}}  # relative to the export dir
     with open(os.path.join(out_dir, "policy.json"), "w") as f:
         json.dump(meta, f, indent=2)

@@ -153,6 +153,11 @@ WARP_NCONMAX = 24
 WARP_NJMAX = 96
 
 
+def pd_kp(kp: float | None = None) -> float:
+    """The PD servos' proportional gain (N m/rad): ``kp`` (:func:`load_model`'s option) or the task's ``KP``."""
+    return KP if kp is None else float(kp)
+
+
 def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = None,
                ls_iterations: int | None = None, imu_sensors: bool = True,
                joint_damping: float | None = None, kp: float | None = None) -> mujoco.MjModel:
@@ -197,7 +202,7 @@ def load_model(pd: bool = True, contacts: str = "all", iterations: int | None = 
             raise RuntimeError("go2.xml torque limits differ from TORQUE_LIMITS")
         m.actuator_gaintype[:] = mujoco.mjtGain.mjGAIN_FIXED
         m.actuator_gainprm[:] = 0.0
-        gain = KP if kp is None else float(kp)
+        gain = pd_kp(kp)
         m.actuator_gainprm[:, 0] = gain
         m.actuator_biastype[:] = mujoco.mjtBias.mjBIAS_AFFINE
         m.actuator_biasprm[:] = 0.0

@@ -210,12 +210,11 @@ def run_protocol(mode: str, robots: int = 8, seed: int = 1, frames: np.ndarray |
 def load_checkpoint_policy(path: str):
     """(policy, model_options) of a checkpoint of ppo_pegrad_go2.py (its deterministic policy and the
     model it was trained in), as scripts/evaluate.py loads it."""
-    import importlib
+    import run_harness
+    from evaluate import load_policy  # scripts/evaluate.py's: the checkpoint's script's load_policy
 
-    import torch
-
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    policy = importlib.import_module(ckpt["script"]).load_policy(ckpt)
+    ckpt = run_harness.load_checkpoint(path)  # a one-line error for a missing or unreadable file
+    policy = load_policy(ckpt, "cpu")
     return policy, (ckpt.get("env_options") or {}).get("model_options")
 
 
