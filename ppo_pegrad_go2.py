@@ -20,8 +20,8 @@ and one of four ways of handling the energy objective (``--method``):
 The actor and the critic are separate networks (the projection touches only the policy's
 parameters); the critic is one MLP trunk with a value head per objective (``--separate-critics``:
 one MLP per objective). Every objective gets its own GAE (truncation bootstraps from
-``info["final_obs"]``, termination does not), its own advantage normalisation and its own
-clipped surrogate.
+``info["final_obs"]``, termination does not, except for the energy objective with
+``--energy-terminal bootstrap``), its own advantage normalisation and its own clipped surrogate.
 
     python ppo_pegrad_go2.py --method pegrad                      # train (paper's settings)
     python ppo_pegrad_go2.py --resume runs/<dir>                  # continue a run exactly
@@ -101,6 +101,10 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """lambda method only: A = A_r - lam * A_e, with A_e the advantage of dt * energy (energy weighted like the env's reward terms, as a penalty -lam * dt * energy would be)"""
     torque_penalty: float = PAPER_TORQUE_WEIGHT
     """penalty method only: weight w of the reward term -w * ||tau||^2 (paper 0.0002; 0 gives the lambda=0 baseline)"""
+    energy_terminal: Literal["cut", "bootstrap"] = "cut"
+    """how the energy objective's GAE treats a termination (a fall): cut (the paper's, read literally: the terminal state's
+    energy value is 0, so a fall ends the energy bill and the energy gradient rewards falling) or bootstrap (from the energy
+    critic on info["final_obs"], as at a truncation: a fall saves no energy); the task objective's bootstrap is always cut"""
     energy_value_coef: float = 1e-3
     """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
@@ -179,19 +183,23 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
 
 # ---------- Pure pieces: GAE, style reward, projections (no env needed; tested in tests/test_ppo_go2.py)
 
-def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):
+def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float, keep_bootstrap=None):
     """Generalised advantage estimation with truncation handled by bootstrapping.
 
     rewards, values, next_values: (T, N) or (T, N, K) (K objectives at once); terminated,
     truncated: (T, N) bool. ``next_values[t]`` is V(s_{t+1}) of the SAME episode: the critic on
     ``info["final_obs"]`` where the episode ended at t, else on the next observation. A
     termination cuts the bootstrap (a terminal state's value is 0); a truncation keeps it; either
-    stops the recursion (the next step belongs to a new episode). Returns (advantages, returns).
+    stops the recursion (the next step belongs to a new episode). ``keep_bootstrap``: optional (K,)
+    bool, the objectives whose bootstrap a termination does NOT cut (``--energy-terminal
+    bootstrap``: a fall does not end the energy bill). Returns (advantages, returns).
     """
     term = terminated.to(rewards.dtype)
     done = (terminated | truncated).to(rewards.dtype)
     if rewards.dim() == 3:
         term, done = term.unsqueeze(-1), done.unsqueeze(-1)
+        if keep_bootstrap is not None:
+            term = term * (~keep_bootstrap.to(term.device)).to(rewards.dtype)
     adv = torch.zeros_like(rewards)
     last = torch.zeros_like(rewards[0])
     for t in range(rewards.shape[0] - 1, -1, -1):
@@ -750,6 +758,7 @@ def main(args: Args | run_harness.Cli) -> str:
     obs_dim, act_dim, amp_dim = venv.obs_dim, venv.act_dim, int(np.asarray(demos.frames).shape[1])
     objs = OBJECTIVES[args.method]
     L = Learner(args, obs_dim, act_dim, demos, len(objs), device)
+    keep_bootstrap = torch.tensor([o == "energy" and args.energy_terminal == "bootstrap" for o in objs])
     buf = Rollout(args, obs_dim, act_dim, len(objs), amp_dim, device)
     batch_size = args.num_envs * args.num_steps
     minibatch_size, num_iterations = batch_size // args.num_minibatches, args.total_timesteps // batch_size
@@ -817,7 +826,7 @@ def main(args: Args | run_harness.Cli) -> str:
             style = args.style_coef * reward_dt * style_reward(logits, args.style_eps)
         rewards = objective_rewards(args.method, buf.task, style, buf.energy, buf.torque, args)
         nextval = bootstrap_values(buf.val, buf.final_val, last_v, buf.term | buf.trunc)
-        adv, ret = gae(rewards, buf.val, nextval, buf.term, buf.trunc, args.gamma, args.gae_lambda)
+        adv, ret = gae(rewards, buf.val, nextval, buf.term, buf.trunc, args.gamma, args.gae_lambda, keep_bootstrap)
         b = {"obs": buf.obs.reshape(batch_size, -1), "act": buf.act.reshape(batch_size, -1), "logp": buf.logp.reshape(-1),
              "adv": adv.reshape(batch_size, -1), "ret": ret.reshape(batch_size, -1), "val": buf.val.reshape(batch_size, -1)}
         amp_s, amp_s2 = buf.amp_s.reshape(-1, amp_dim), buf.amp_s2.reshape(-1, amp_dim)

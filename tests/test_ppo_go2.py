@@ -80,6 +80,27 @@ def test_gae_truncation_and_termination_hand_computed():
     assert math.isclose(adv2[0, 1, 1].item(), 2 - 3.0, abs_tol=1e-6)
 
 
+def test_energy_terminal_bootstrap_treats_a_fall_as_a_truncation_for_energy_only():
+    """--energy-terminal bootstrap: the energy column's GAE at a termination equals its GAE with that
+    termination read as a truncation (bootstrapped from V_e(final_obs), recursion stopped); the task
+    column is unchanged; at the terminal step, by hand: A_e = e + gamma V_e(final_obs) - V_e."""
+    gen = torch.Generator().manual_seed(3)
+    T, N, g, lam = 5, 3, 0.99, 0.95
+    r, v, nv = (torch.randn(T, N, 2, generator=gen, dtype=torch.float64) for _ in range(3))
+    term = torch.zeros(T, N, dtype=torch.bool); term[1, 0] = term[3, 2] = True
+    trunc = torch.zeros(T, N, dtype=torch.bool); trunc[2, 1] = True
+    keep = torch.tensor([False, True])
+    cut, _ = P.gae(r, v, nv, term, trunc, g, lam)
+    boot, _ = P.gae(r, v, nv, term, trunc, g, lam, keep_bootstrap=keep)
+    as_trunc, _ = P.gae(r[..., 1], v[..., 1], nv[..., 1], torch.zeros_like(term), term | trunc, g, lam)
+    assert torch.equal(boot[..., 0], cut[..., 0])
+    assert torch.allclose(boot[..., 1], as_trunc, atol=1e-12)
+    assert math.isclose(boot[1, 0, 1].item(), (r[1, 0, 1] + g * nv[1, 0, 1] - v[1, 0, 1]).item(), rel_tol=1e-12)
+    assert math.isclose(cut[1, 0, 1].item(), (r[1, 0, 1] - v[1, 0, 1]).item(), rel_tol=1e-12)
+    assert not torch.allclose(boot[..., 1], cut[..., 1])  # the flag changes the terminations' energy advantage
+    assert torch.equal(boot[:, 1], cut[:, 1])  # an env without a termination is untouched
+
+
 def test_lambda_scalarisation_is_the_penalised_reward_advantage():
     """A_r - lam A_e equals the GAE of r - lam * dt * e (GAE is linear in reward and value)."""
     gen = torch.Generator().manual_seed(1)
@@ -239,6 +260,7 @@ def test_end_to_end_each_method(tmp_path, method):
     extra = ["--eval-every", "64", "--eval-episodes", "1", "--stand-burnin-s", "0.1", "--stand-seconds", "0.3",
              "--walk-distance", "0.05", "--walk-startup-s", "0.1", "--walk-slowdown-s", "0.1"] \
         if method == "pegrad" else ["--eval-every", "0"]
+    extra += ["--energy-terminal", "bootstrap"] if method == "pegrad-chain" else []
     run(TINY + ["--method", method, "--total-timesteps", "128", "--run-dir", d, "--checkpoint-every", "64"] + extra)
     s = scalars(d)
     tags = {t for t, _ in s}
