@@ -407,8 +407,8 @@ def main(args: Args | run_harness.Cli) -> None:
             if global_step % args.policy_frequency == 0:
                 for _ in range(args.policy_frequency):
                     logs.update(actor_update())
-            if progress.phase != "learning":  # after the first updates, so a --compile run's estimate leaves out the compile
-                progress.mark("learning")
+            if progress.phase != "learning" and (not args.compile or warm.pending <= 0):
+                progress.mark("learning")  # once every compiled step has compiled: the estimate leaves the compile out
             if global_step % args.log_every == 0:
                 sps = int((global_step + 1 - progress.start) / (time.time() - start_time))
                 log_scalars(writer, global_step, logs, diag, agent, run_state, sps)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+import run_harness
 import sac_common
 import sac_lambda
 import sac_optim
@@ -100,6 +101,9 @@ def test_forty_training_steps_do_not_recompile(name, target_every, tmp_path, mon
         mod.main(mod.Args(**cfg, compile=True, run_dir=str(tmp_path)))
     s = scalars(tmp_path)
     assert len(s["losses/qf1_loss"]) == 8 and len({v for _, v in s["losses/alpha"]}) > 1
+    # the run's time estimate starts once every step has compiled: after step 102, the first with
+    # diagnostics (102 % 3 == 0), where the first learning step is 100 (sac_lambda: no diagnostics)
+    assert run_harness._RUN["progress"]._mark[1] == (100 if mod is sac_lambda else 102)
 
 
 def test_warm_guards_switch_guard_checks_off_after_every_step_compiled_and_back_on():
