@@ -105,6 +105,11 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """how the energy objective's GAE treats a termination (a fall): cut (the paper's, read literally: the terminal state's
     energy value is 0, so a fall ends the energy bill and the energy gradient rewards falling) or bootstrap (from the energy
     critic on info["final_obs"], as at a truncation: a fall saves no energy); the task objective's bootstrap is always cut"""
+    energy_grad: Literal["all", "mean"] = "all"
+    """pegrad / pegrad-chain: the energy surrogate's gradient over every policy parameter (all, the paper's) or over the
+    mean network only (mean: its log-std part is zeroed before the projection); the evaluated, deployed policy is the
+    deterministic mean, so the energy its exploration noise costs is not energy the robot spends, and g_E's log-std part
+    only shrinks the exploration (SAC's --energy-grad mean is the same idea)"""
     energy_value_coef: float = 1e-3
     """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
@@ -470,6 +475,9 @@ def validate(args: Args) -> None:
         run_harness.fail(f"--joint-damping must be a finite number >= 0 (N m s/rad), got {args.joint_damping}")
     if args.kp is not None and not (math.isfinite(args.kp) and args.kp > 0):
         run_harness.fail(f"--kp must be a finite number > 0 (N m/rad), got {args.kp}")
+    if args.energy_grad != "all" and args.method not in ("pegrad", "pegrad-chain"):
+        run_harness.fail(f"--energy-grad {args.energy_grad} needs --method pegrad or pegrad-chain (a separate energy gradient), "
+                         f"got --method {args.method}")
     if not 0 < args.style_eps < 1:
         run_harness.fail(f"--style-eps must be in (0, 1), got {args.style_eps}")
     if min(args.actor_hidden + args.critic_hidden + args.disc_hidden + (1,)) < 1 or \
@@ -535,6 +543,9 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=args.learning_rate, eps=1e-5)
         self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=args.disc_learning_rate, eps=1e-5)
         self.actor_params = list(self.actor.parameters())
+        offsets = np.cumsum([0] + [p.numel() for p in self.actor_params])
+        i = next(i for i, p in enumerate(self.actor_params) if p is self.actor.log_std)
+        self.log_std_slice = slice(int(offsets[i]), int(offsets[i + 1]))  # its entries in a flat actor gradient
 
     lr = property(lambda self: self.actor_opt.param_groups[0]["lr"])
 
@@ -656,6 +667,8 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
     L.actor_opt.zero_grad(set_to_none=False)
     if args.method in ("pegrad", "pegrad-chain"):
         flat = flat_grads([top_loss] + [pg[k] for k in range(1, K)], L.actor_params)
+        if args.energy_grad == "mean":  # the energy gradient shapes the deployed (mean) policy, not the exploration noise
+            flat[objs.index("energy")][L.log_std_slice] = 0.0
         if K == 2:
             update, st = pegrad_project(flat[0], flat[1])
             out.update({"pegrad/cos_gr_ge": st["cos"], "pegrad/norm_gr": st["norm_gr"], "pegrad/norm_ge": st["norm_ge"],

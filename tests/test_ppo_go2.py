@@ -260,7 +260,7 @@ def test_end_to_end_each_method(tmp_path, method):
     extra = ["--eval-every", "64", "--eval-episodes", "1", "--stand-burnin-s", "0.1", "--stand-seconds", "0.3",
              "--walk-distance", "0.05", "--walk-startup-s", "0.1", "--walk-slowdown-s", "0.1"] \
         if method == "pegrad" else ["--eval-every", "0"]
-    extra += ["--energy-terminal", "bootstrap"] if method == "pegrad-chain" else []
+    extra += ["--energy-terminal", "bootstrap", "--energy-grad", "mean"] if method == "pegrad-chain" else []
     run(TINY + ["--method", method, "--total-timesteps", "128", "--run-dir", d, "--checkpoint-every", "64"] + extra)
     s = scalars(d)
     tags = {t for t, _ in s}
@@ -379,6 +379,46 @@ def test_checkpoint_from_before_the_energy_value_coef_rename_resumes(tmp_path):
     assert new_args["energy_value_coef"] == 2e-3 and "energy_scale" not in new_args
 
 
+@pytest.mark.parametrize("method", ["pegrad", "pegrad-chain"])
+def test_energy_grad_mean_zeroes_only_the_log_std_part_of_g_e(monkeypatch, method):
+    """--energy-grad mean: the energy gradient handed to the projection has a zero log-std part and
+    the same mean-network part as with --energy-grad all; the other gradients are untouched."""
+    from envs.go2 import load_demos
+    seen = {}
+
+    def spy(name, real):
+        def f(*a, **k):
+            seen[name] = [x.clone() for x in a] if name == "pegrad" else a[0].clone()
+            return real(*a, **k)
+        return f
+    monkeypatch.setattr(P, "pegrad_project", spy("pegrad", P.pegrad_project))
+    monkeypatch.setattr(P, "chain_project", spy("chain", P.chain_project))
+    objs = P.OBJECTIVES[method]
+    g, B = torch.Generator().manual_seed(0), 64
+    grads = {}
+    for how in ("all", "mean"):
+        torch.manual_seed(0)
+        args = P.Args(method=method, energy_grad=how, actor_hidden=(16,), critic_hidden=(16,), disc_hidden=(16,))
+        L = P.Learner(args, 48, 12, load_demos(None), len(objs), "cpu")
+        with torch.no_grad():
+            obs = torch.randn(B, 48, generator=g) if how == "all" else mb["obs"]
+            d = L.actor.dist(obs)
+            act = d.sample() if how == "all" else mb["act"]
+        if how == "all":
+            mb = {"obs": obs, "act": act, "logp": d.log_prob(act).sum(-1) - 0.05,
+                  "adv": torch.randn(B, len(objs), generator=g)}
+        P.update_actor(L, args, mb, objs, 0.02)
+        grads[how] = torch.stack(seen["pegrad"]) if method == "pegrad" else seen["chain"]
+    sl, e = L.log_std_slice, objs.index("energy")
+    assert sl.stop - sl.start == 12
+    assert torch.equal(grads["mean"][e, sl], torch.zeros(12)) and grads["all"][e, sl].abs().min() > 0
+    keep = torch.ones(grads["all"].shape[1], dtype=torch.bool)
+    keep[sl] = False
+    assert torch.allclose(grads["mean"][e, keep], grads["all"][e, keep])
+    others = [k for k in range(len(objs)) if k != e]
+    assert torch.allclose(grads["mean"][others], grads["all"][others])
+
+
 # ------------------------------------------------------------------------------ CLI
 @pytest.mark.parametrize("argv, needle", [
     (["--method", "sgd"], "valid choices: pegrad, lambda, penalty, pegrad-chain"),
@@ -387,6 +427,7 @@ def test_checkpoint_from_before_the_energy_value_coef_rename_resumes(tmp_path):
     (["--num-envs", "0"], "--num-envs must be"),
     (["--energy", "joules"], "abs_torque, abs_actuator_force, mech_power"),
     (["--num-envs", "6", "--num-steps", "1", "--num-minibatches", "4"], "divisible"),
+    (["--method", "penalty", "--energy-grad", "mean"], "--energy-grad mean needs --method pegrad or pegrad-chain"),
 ])
 def test_bad_cli_in_process(argv, needle):
     with pytest.raises(SystemExit) as e:
