@@ -36,7 +36,9 @@ terminated) max Q_e'(s', a')`` without entropy term (the bonus lives in the soft
 both actor losses), ``s`` the warm-up mean energy per step and Q_e = s * Q_net (every loss in
 the env's energy units); bootstrapping through truncation, not termination; CleanRL/LeanRL's
 delayed actor updates (``policy_frequency`` of them every ``policy_frequency`` steps).
-``--energy-twin mean`` and ``--energy-target-action mean`` are the energy critic's alternatives.
+``--energy-twin mean``, ``--energy-target-action mean`` and ``--energy-terminal bootstrap`` (the
+energy target bootstraps through a termination too, so a fall saves no energy) are the energy
+critic's alternatives.
 """
 
 from __future__ import annotations
@@ -76,6 +78,10 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """H1 tasks only: keep HumanoidBench's own `small_control` factor in the reward (the paper's Base)"""
     energy_weight: float = 1.0
     """uniform weight on every actuator's energy (e x weight); e.g. 100 for the energy-dominated regime check"""
+    energy_terminal: Literal["cut", "bootstrap"] = "cut"
+    """how the energy target treats a termination (an H1 fall; dm_control tasks never terminate): cut (the paper's,
+    read literally: e + 0, so a fall ends the energy bill and minimising energy rewards falling) or bootstrap (e +
+    gamma Q_e'(s', a') as at a truncation: a fall saves no energy); the task target always cuts"""
 
     # algorithm (defaults: the paper's hyperparameter table)
     total_timesteps: int = 2_000_000
@@ -490,8 +496,9 @@ def update_critics(agent: Learner, data: dict, obs_stats) -> dict:
         else:
             qt = agent.qf_target(n_next, next_a)
         not_done = 1.0 - data["term"]
+        not_done_e = not_done if args.energy_terminal == "cut" else torch.ones_like(not_done)
         target_r = data["rew"] + args.gamma * not_done * (torch.min(qt[0], qt[1]) - alpha * next_logp)
-        target_e = data["energy"] / energy_scale + args.gamma * not_done * energy_twin_value(qt[2], qt[3], args.energy_twin)
+        target_e = data["energy"] / energy_scale + args.gamma * not_done_e * energy_twin_value(qt[2], qt[3], args.energy_twin)
         targets = torch.stack([target_r, target_r, target_e, target_e])
     q = agent.qf(n_obs, data["act"])
     per_member = ((q - targets) ** 2).mean(1)

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import sac_common
+import sac_lambda
 import sac_optim
 import sac_pcgrad
 import sac_pegrad
@@ -354,6 +355,38 @@ def test_energy_twin_and_target_action_set_the_energy_target(twin, target_action
         for t in ("sample", "mean"):
             if (w, t) != (twin, target_action):
                 assert float((bootstrap(w, t) - e_next).abs().max()) > 1e-6
+
+
+@pytest.mark.parametrize("module", [sac_pegrad, sac_pcgrad, sac_lambda], ids=lambda m: m.__name__)
+def test_energy_terminal_bootstrap_charges_energy_after_a_fall(module):
+    """--energy-terminal: at a terminal transition the energy target is e/s alone (cut, the paper's
+    literal form) or e/s + gamma max Q_e'(s', a') (bootstrap); non-terminal rows and the task
+    members' target are the same under both."""
+    from tests.test_sac_compile import built
+
+    losses = {}
+    for how in ("cut", "bootstrap"):
+        args, L, rb, stats = built(module, "mlp", True, energy_terminal=how)
+        torch.manual_seed(5)
+        batch = {k: v.clone() for k, v in rb.sample(args.batch_size).items()}
+        batch["term"][:4] = 1.0  # some falls in the batch
+        n_obs, n_next = sac_common.normalize(batch["obs"], stats), sac_common.normalize(batch["next_obs"], stats)
+        with torch.no_grad():
+            q = L.qf(n_obs, batch["act"])
+            torch.manual_seed(3)
+            next_a, next_logp = L.actor.sample(n_next)
+            qt = L.qf_target(n_next, next_a)
+        nd = 1.0 - batch["term"]
+        nd_e = nd if how == "cut" else torch.ones_like(nd)
+        target_e = batch["energy"] / L.energy_scale + args.gamma * nd_e * torch.max(qt[2], qt[3])
+        target_r = batch["rew"] + args.gamma * nd * (torch.min(qt[0], qt[1]) - L.alpha_t * next_logp)
+        torch.manual_seed(3)
+        out = module.update_critics(L, batch, stats)
+        assert float(out["losses/qfe1_loss"]) == pytest.approx(float(((q[2] - target_e) ** 2).mean()), rel=1e-5)
+        assert float(out["losses/qf1_loss"]) == pytest.approx(float(((q[0] - target_r) ** 2).mean()), rel=1e-5)
+        losses[how] = (float(out["losses/qfe1_loss"]), float(out["losses/qf1_loss"]))
+    assert losses["cut"][0] != pytest.approx(losses["bootstrap"][0], rel=1e-4)  # the flag reaches the target
+    assert losses["cut"][1] == pytest.approx(losses["bootstrap"][1], rel=1e-6)
 
 
 def test_energy_twin_mean_is_autograd_of_its_loss():
