@@ -102,14 +102,9 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     torque_penalty: float = PAPER_TORQUE_WEIGHT
     """penalty method only: weight w of the reward term -w * ||tau||^2 (paper 0.0002; 0 gives the lambda=0 baseline)"""
     energy_terminal: Literal["cut", "bootstrap"] = "cut"
-    """how the energy objective's GAE treats a termination (a fall): cut (the paper's, read literally: the terminal state's
-    energy value is 0, so a fall ends the energy bill and the energy gradient rewards falling) or bootstrap (from the energy
-    critic on info["final_obs"], as at a truncation: a fall saves no energy); the task objective's bootstrap is always cut"""
+    """how the energy objective's GAE treats a termination (a fall): cut (the paper's, read literally: the terminal state's energy value is 0, so a fall ends the energy bill and the energy gradient rewards falling) or bootstrap (from the energy critic on info["final_obs"], as at a truncation: a fall saves no energy); the task objective's bootstrap is always cut"""
     energy_grad: Literal["all", "mean"] = "all"
-    """pegrad / pegrad-chain: the energy surrogate's gradient over every policy parameter (all, the paper's) or over the
-    mean network only (mean: its log-std part is zeroed before the projection); the evaluated, deployed policy is the
-    deterministic mean, so the energy its exploration noise costs is not energy the robot spends, and g_E's log-std part
-    only shrinks the exploration (SAC's --energy-grad mean is the same idea)"""
+    """pegrad / pegrad-chain: g_E over every policy parameter (all, the paper's) or over the mean network only (mean: its log-std entries zeroed before the projection); the deployed policy is the mean, so the energy its exploration noise costs is not energy the robot spends"""
     energy_value_coef: float = 1e-3
     """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------

@@ -62,9 +62,7 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     energy_weight: float = 1.0
     """uniform weight on every actuator's energy (e x weight); e.g. 100 for the energy-dominated regime check"""
     energy_terminal: Literal["cut", "bootstrap"] = "cut"
-    """how the energy target treats a termination (an H1 fall; dm_control tasks never terminate): cut (the paper's,
-    read literally: e + 0, so a fall ends the energy bill and minimising energy rewards falling) or bootstrap (e +
-    gamma Q_e'(s', a') as at a truncation: a fall saves no energy); the task target always cuts"""
+    """how the energy target treats a termination (an H1 fall; dm_control tasks never terminate): cut (the paper's, read literally: e + 0, so a fall ends the energy bill and minimising energy rewards falling) or bootstrap (e + gamma Q_e'(s', a') as at a truncation: a fall saves no energy); the task target always cuts"""
 
     # algorithm (defaults: the paper's hyperparameter table)
     total_timesteps: int = 2_000_000
