@@ -105,6 +105,8 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """how the energy objective's GAE treats a termination (a fall): cut (the paper's, read literally: the terminal state's energy value is 0, so a fall ends the energy bill and the energy gradient rewards falling) or bootstrap (from the energy critic on info["final_obs"], as at a truncation: a fall saves no energy); the task objective's bootstrap is always cut"""
     energy_grad: Literal["all", "mean"] = "all"
     """pegrad / pegrad-chain: g_E over every policy parameter (all, the paper's) or over the mean network only (mean: its log-std entries zeroed before the projection); the deployed policy is the mean, so the energy its exploration noise costs is not energy the robot spends"""
+    task_ref: Literal["minibatch", "ema"] = "minibatch"
+    """pegrad: what g_E is projected against: this minibatch's g_R (the paper) or `ema`, g_R averaged over the actor steps with Adam's beta1 (bias-corrected), a less noisy task direction (sac_pegrad.py's default); the cap stays this minibatch's ||g_R||"""
     energy_value_coef: float = 1e-3
     """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
@@ -228,7 +230,7 @@ def style_reward(logits: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
     return torch.minimum(F.softplus(logits), torch.full_like(logits, -math.log(eps)))
 
 
-def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
+def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300, ref: Optional[torch.Tensor] = None):
     """Algorithm 1 (PEGrad) on two flat gradients, branch-free; returns ``(update, proj_stats)``.
 
     The same contract, numerics and stats keys as ``sac_pegrad.pegrad_project`` (and the same
@@ -236,17 +238,23 @@ def pegrad_project(g_r: torch.Tensor, g_e: torch.Tensor, eps: float = 1e-300):
     by min(1, ||g_R|| / ||g_E_perp||); update = g_R + g_E_perp (so ``update - g_r`` is the
     rescaled g_E_perp). float64 arithmetic, results in the input dtype; g_R = 0 gives update = 0,
     g_E = 0 gives update = g_R, never NaN. ``proj_stats`` (0-dim): cos, norm_gr, norm_ge,
-    norm_ge_perp (after the rescale), rescaled (1.0 where the rescale fired).
+    norm_ge_perp (after the rescale), rescaled (1.0 where the rescale fired). ``ref`` (``--task-ref
+    ema``): g_E is projected orthogonal to ``ref`` instead of g_R; the cap is still ||g_R||
+    (+ stat cos_gr_ref).
     """
     r = g_r.to(torch.float64, copy=True)
     perp = g_e.to(torch.float64, copy=True)  # becomes g_E_perp in place
     rr, ee, re = r @ r, perp @ perp, r @ perp
-    perp.addcmul_(r, -re / rr.clamp_min(eps))
+    d = r if ref is None else ref.to(torch.float64)  # the direction g_E is projected against
+    dd, de = (rr, re) if ref is None else (d @ d, d @ perp)
+    perp.addcmul_(d, -de / dd.clamp_min(eps))
     n_r, n_e, n_p = rr.sqrt(), ee.sqrt(), torch.linalg.vector_norm(perp)
     scale = torch.clamp(n_r / n_p.clamp_min(eps), max=1.0)
     update = r.addcmul_(perp, scale)
     proj_stats = {"cos": re / (n_r * n_e).clamp_min(eps), "norm_gr": n_r, "norm_ge": n_e,
              "norm_ge_perp": scale * n_p, "rescaled": (n_p > n_r).double()}
+    if ref is not None:
+        proj_stats["cos_gr_ref"] = (d @ g_r.to(torch.float64)) / (dd.sqrt() * n_r).clamp_min(eps)
     return update.to(g_r.dtype), {k: v.to(g_r.dtype) for k, v in proj_stats.items()}
 
 
@@ -470,6 +478,8 @@ def validate(args: Args) -> None:
         run_harness.fail(f"--joint-damping must be a finite number >= 0 (N m s/rad), got {args.joint_damping}")
     if args.kp is not None and not (math.isfinite(args.kp) and args.kp > 0):
         run_harness.fail(f"--kp must be a finite number > 0 (N m/rad), got {args.kp}")
+    if args.task_ref != "minibatch" and args.method != "pegrad":
+        run_harness.fail(f"--task-ref {args.task_ref} needs --method pegrad, got --method {args.method}")
     if args.energy_grad != "all" and args.method not in ("pegrad", "pegrad-chain"):
         run_harness.fail(f"--energy-grad {args.energy_grad} needs --method pegrad or pegrad-chain (a separate energy gradient), "
                          f"got --method {args.method}")
@@ -541,6 +551,8 @@ class Learner:
         offsets = np.cumsum([0] + [p.numel() for p in self.actor_params])
         i = next(i for i, p in enumerate(self.actor_params) if p is self.actor.log_std)
         self.log_std_slice = slice(int(offsets[i]), int(offsets[i + 1]))  # its entries in a flat actor gradient
+        self.gr_ema = torch.zeros(int(offsets[-1]), device=device)  # --task-ref ema: g_R's running average
+        self.gr_ema_n = 0  # and its count (bias correction)
 
     lr = property(lambda self: self.actor_opt.param_groups[0]["lr"])
 
@@ -549,11 +561,22 @@ class Learner:
             g["lr"] = lr
 
     def state_dict(self) -> dict:
-        return {k: getattr(self, k).state_dict() for k in self.PARTS}
+        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n}
 
     def load_state_dict(self, d: dict) -> None:
         for k in self.PARTS:
             getattr(self, k).load_state_dict(d[k])
+        if "gr_ema" in d:  # checkpoints from before --task-ref have none (and ran with minibatch)
+            self.gr_ema.copy_(d["gr_ema"])
+            self.gr_ema_n = int(d["gr_ema_n"])
+
+    def task_ref(self, g_r: torch.Tensor) -> torch.Tensor:
+        """``--task-ref ema``: fold g_R into its running average (Adam's beta1) and return the
+        bias-corrected average m / (1 - beta1^n)."""
+        b1 = self.actor_opt.param_groups[0]["betas"][0]
+        self.gr_ema.mul_(b1).add_(g_r, alpha=1 - b1)
+        self.gr_ema_n += 1
+        return self.gr_ema / (1 - b1 ** self.gr_ema_n)
 
 
 class Rollout:
@@ -665,9 +688,12 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
         if args.energy_grad == "mean":  # the energy gradient shapes the deployed (mean) policy, not the exploration noise
             flat[objs.index("energy")][L.log_std_slice] = 0.0
         if K == 2:
-            update, st = pegrad_project(flat[0], flat[1])
+            ref = L.task_ref(flat[0]) if args.task_ref == "ema" else None
+            update, st = pegrad_project(flat[0], flat[1], ref=ref)
             out.update({"pegrad/cos_gr_ge": st["cos"], "pegrad/norm_gr": st["norm_gr"], "pegrad/norm_ge": st["norm_ge"],
                         "pegrad/norm_ge_perp": st["norm_ge_perp"], "pegrad/rescale_frac": st["rescaled"]})
+            if ref is not None:
+                out["pegrad/cos_gr_ref"] = st["cos_gr_ref"]
         else:
             update, _, dg = chain_project(torch.stack(flat))
             for k in range(1, K):  # per lower objective; the pegrad/*_ge ones are the lowest's (energy)

@@ -359,7 +359,8 @@ def test_checkpoint_from_before_the_energy_value_coef_rename_resumes(tmp_path):
     """A checkpoint whose stored args still say ``energy_scale`` (the flag's name before it became
     --energy-value-coef) resumes with that value, and continues exactly as an uninterrupted run."""
     a, b = str(tmp_path / "a"), str(tmp_path / "b")
-    common = TINY + ["--method", "pegrad", "--eval-every", "0", "--checkpoint-every", "64", "--energy-value-coef", "2e-3"]
+    common = TINY + ["--method", "pegrad", "--eval-every", "0", "--checkpoint-every", "64", "--energy-value-coef", "2e-3",
+                     "--task-ref", "ema"]  # (the EMA of g_R is part of the exact resume)
     run(common + ["--total-timesteps", "192", "--run-dir", a])
     run(common + ["--total-timesteps", "128", "--run-dir", b])
     last = os.path.join(b, "checkpoints", "last.pt")
@@ -372,7 +373,7 @@ def test_checkpoint_from_before_the_energy_value_coef_rename_resumes(tmp_path):
     sa, sb = scalars(a), scalars(b)
     timing = ("charts/SPS", "charts/rollout_seconds", "charts/update_seconds")
     keys = [k for k in sa if k[1] == 192 and k[0] not in timing]
-    assert len(keys) > 20 and ("losses/value_loss_energy", 192) in keys
+    assert len(keys) > 20 and ("losses/value_loss_energy", 192) in keys and ("pegrad/cos_gr_ref", 192) in keys
     for k in keys:
         assert sa[k] == sb[k], (k, sa[k], sb[k])
     new_args = torch.load(last, weights_only=False)["args"]
@@ -419,6 +420,29 @@ def test_energy_grad_mean_zeroes_only_the_log_std_part_of_g_e(monkeypatch, metho
     assert torch.allclose(grads["mean"][others], grads["all"][others])
 
 
+def test_task_ref_ema_projects_against_the_running_average_and_caps_by_g_r():
+    """--task-ref ema: g_E_perp is orthogonal to ref (not to g_R), its norm is at most ||g_R||, and
+    ref = g_R is Algorithm 1 itself; Learner.task_ref is the bias-corrected beta1 average."""
+    gen = torch.Generator().manual_seed(7)
+    g_r, g_e, ref = (torch.randn(50, generator=gen, dtype=torch.float64) for _ in range(3))
+    g_e = 5 * g_e  # large: the cap binds
+    upd, st = P.pegrad_project(g_r, g_e, ref=ref)
+    perp = upd - g_r
+    assert abs(float(perp @ ref)) < 1e-9 * float(perp.norm() * ref.norm()) and abs(float(perp @ g_r)) > 1e-3
+    assert float(perp.norm()) <= float(g_r.norm()) * (1 + 1e-12) and float(st["rescaled"]) == 1.0
+    assert math.isclose(float(st["cos_gr_ref"]), float(g_r @ ref / (g_r.norm() * ref.norm())), rel_tol=1e-9)
+    same, _ = P.pegrad_project(g_r, g_e, ref=g_r.clone())
+    plain, _ = P.pegrad_project(g_r, g_e)
+    assert torch.allclose(same, plain, rtol=0, atol=1e-12)
+    from envs.go2 import load_demos
+    L = P.Learner(P.Args(actor_hidden=(4,), critic_hidden=(4,), disc_hidden=(4,)), 48, 12, load_demos(None), 2, "cpu")
+    n = L.gr_ema.numel()
+    g1, g2 = torch.randn(n, generator=gen), torch.randn(n, generator=gen)
+    assert torch.allclose(L.task_ref(g1), g1)  # one step: the bias-corrected average is g1 itself
+    assert torch.allclose(L.task_ref(g2), (0.9 * 0.1 * g1 + 0.1 * g2) / (1 - 0.9 ** 2), atol=1e-6)
+    assert L.state_dict()["gr_ema_n"] == 2
+
+
 # ------------------------------------------------------------------------------ CLI
 @pytest.mark.parametrize("argv, needle", [
     (["--method", "sgd"], "valid choices: pegrad, lambda, penalty, pegrad-chain"),
@@ -428,6 +452,7 @@ def test_energy_grad_mean_zeroes_only_the_log_std_part_of_g_e(monkeypatch, metho
     (["--energy", "joules"], "abs_torque, abs_actuator_force, mech_power"),
     (["--num-envs", "6", "--num-steps", "1", "--num-minibatches", "4"], "divisible"),
     (["--method", "penalty", "--energy-grad", "mean"], "--energy-grad mean needs --method pegrad or pegrad-chain"),
+    (["--method", "lambda", "--task-ref", "ema"], "--task-ref ema needs --method pegrad"),
 ])
 def test_bad_cli_in_process(argv, needle):
     with pytest.raises(SystemExit) as e:
