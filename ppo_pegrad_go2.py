@@ -571,12 +571,13 @@ class Learner:
             self.gr_ema_n = int(d["gr_ema_n"])
 
     def task_ref(self, g_r: torch.Tensor) -> torch.Tensor:
-        """``--task-ref ema``: fold g_R into its running average (Adam's beta1) and return the
-        bias-corrected average m / (1 - beta1^n)."""
+        """``--task-ref ema``: fold g_R into its running average (Adam's beta1; a non-finite g_R, whose
+        step is skipped, is left out) and return the bias-corrected average m / (1 - beta1^n)."""
         b1 = self.actor_opt.param_groups[0]["betas"][0]
-        self.gr_ema.mul_(b1).add_(g_r, alpha=1 - b1)
-        self.gr_ema_n += 1
-        return self.gr_ema / (1 - b1 ** self.gr_ema_n)
+        if bool(torch.isfinite(g_r).all()):
+            self.gr_ema.mul_(b1).add_(g_r, alpha=1 - b1)
+            self.gr_ema_n += 1
+        return self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)
 
 
 class Rollout:

@@ -441,6 +441,10 @@ def test_task_ref_ema_projects_against_the_running_average_and_caps_by_g_r():
     assert torch.allclose(L.task_ref(g1), g1)  # one step: the bias-corrected average is g1 itself
     assert torch.allclose(L.task_ref(g2), (0.9 * 0.1 * g1 + 0.1 * g2) / (1 - 0.9 ** 2), atol=1e-6)
     assert L.state_dict()["gr_ema_n"] == 2
+    bad = g1.clone()
+    bad[0] = float("nan")  # a non-finite g_R (its Adam step is skipped) leaves the average as it was
+    assert torch.allclose(L.task_ref(bad), (0.9 * 0.1 * g1 + 0.1 * g2) / (1 - 0.9 ** 2), atol=1e-6)
+    assert L.state_dict()["gr_ema_n"] == 2
 
 
 # ------------------------------------------------------------------------------ CLI
