@@ -494,6 +494,10 @@ class Go2VecEnv(Go2VecEnvBase):
         """World-frame base linear velocity (N, 3)."""
         return self._task.sim.qvel[:, 0:3].copy()
 
+    def feet_contact(self) -> np.ndarray:
+        """(N, 4) bool: which feet (FL FR RL RR) touched the floor in the last step (unfiltered)."""
+        return self._task.last_contact.copy()
+
     def set_command(self, cmd) -> None:
         """Set the command (N, 3) or (3,) of every env now; with ``fixed_command`` it stays fixed
         (also across resets), otherwise resampling overwrites it at the next resample/reset."""

@@ -479,6 +479,10 @@ class Go2WarpVecEnv(go2_task.Go2VecEnvBase):
         """World-frame base linear velocity (N, 3)."""
         return self.sim.qvel[:, 0:3].clone()
 
+    def feet_contact(self) -> torch.Tensor:
+        """(N, 4) bool: which feet (FL FR RL RR) touched the floor in the last step (unfiltered)."""
+        return self.last_contact.clone()
+
     # ---- the step
     def step(self, actions):
         n, s, W = self.num_envs, self.sim, self._weights_dt

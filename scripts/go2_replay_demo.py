@@ -28,7 +28,7 @@ over one episode of ``seconds``: falls, distance, mean forward speed after the r
 term exp(-|v_cmd - v|^2 / 0.25), the task reward per step and each reward term per step (weighted,
 x dt: ``charts/reward_terms/<term>`` of ppo_pegrad_go2.py), the task return of the episode, sum|tau|
 per step, the action's size and the fraction of steps each foot is on the floor (the env's
-filtered contact; a trot: about 0.5 each, a shuffle: two feet at 1); the path from standing to the generator (its actions scaled by
+foot contact; a trot: about 0.5 each, a shuffle: two feet at 1); the path from standing to the generator (its actions scaled by
 0 ... 1: does a half-learnt trot score above standing?); then the walking protocol (envs.go2_protocols.walking: nominal
 robot, no noise) on each controller. The AMP style reward needs a trained discriminator and is not
 scored here.
@@ -161,7 +161,7 @@ def run_episode(mode: str, robots: int = 8, seconds: float = 20.0, seed: int = 0
         sums["tau"] += np.where(m, info["energy_abs_torque"], 0.0)
         wz = obs[:, 5] / go2.OBS_SCALES["ang_vel"]      # after the step (a reset robot: not counted)
         sums["wz2"] += np.where(m & ~trunc, wz * wz, 0.0)
-        contact += (m & ~trunc)[:, None] * venv._task.last_contact
+        contact += (m & ~trunc)[:, None] * venv.feet_contact()
         sums["abs_a"] += np.where(m, np.abs(a).mean(axis=1), 0.0)
         sums["clipped"] += np.where(m, (np.abs(a) > go2.ACTION_CLIP).mean(axis=1), 0.0)
         a_max = max(a_max, float(np.abs(a[m]).max()) if m.any() else 0.0)

@@ -397,6 +397,11 @@ def test_vec_env_contract():
     assert info["amp_obs"].shape == (2, 24) and info["final_obs"].shape == (2, 48)
     assert set(info["episode"]) >= {"r", "l", "e"} and info["_episode"].dtype == bool
     assert venv.base_pos().shape == (2, 3) and venv.base_lin_vel().shape == (2, 3)
+    assert venv.feet_contact().shape == (2, 4) and venv.feet_contact().dtype == bool
+    assert not venv.feet_contact().all()  # one step after the reset the robots are still dropping
+    for _ in range(20):
+        venv.step(np.zeros((2, 12), np.float32))
+    assert venv.feet_contact().all()  # settled: all four feet on the floor
     np.testing.assert_array_equal(obs[:, 9:12], [[1.0, 0.0, 0.0]] * 2)
     venv.set_command([0.0, 0.0, 0.0])
     obs, *_ = venv.step(np.zeros((2, 12)))
@@ -734,6 +739,7 @@ def test_warp_contract_and_state_round_trip(warp_backend):
     torch.testing.assert_close(rew, sum(v for k, v in info["reward_terms"].items() if k != "torque"))
     assert info["amp_obs"].shape == (2, 24) and info["final_obs"].shape == (2, 48)
     assert set(info["episode"]) >= {"r", "l", "e"} and info["_episode"].dtype == torch.bool
+    assert w.feet_contact().shape == (2, 4) and w.feet_contact().dtype == torch.bool
     np.testing.assert_allclose(obs[:, 9:12].numpy(), [[1.0, 0.0, 0.0]] * 2)
     w.set_command([0.0, 0.0, 0.0])
     obs, *_ = w.step(np.zeros((2, 12)))  # numpy actions are accepted too
