@@ -9,6 +9,7 @@ and one of four ways of handling the energy objective (``--method``):
                    the task surrogate g_R and of the energy surrogate g_E over the flattened
                    policy parameters are combined by Algorithm 1 (project g_E orthogonal to
                    g_R, rescale to at most ||g_R||, step along g_R + g_E_perp). No torque penalty.
+                   ``--projection step`` projects Adam's steps instead of the gradients.
 * ``lambda``       two value functions, one scalarised advantage A_r - lam * A_e (Appendix "MO-PPO").
 * ``penalty``      the paper's AMP+PPO baseline: one value function, torque penalty
                    -w ||tau||^2 in the reward (``--torque-penalty w``, paper 0.0002; 0 = lambda 0).
@@ -22,6 +23,8 @@ parameters); the critic is one MLP trunk with a value head per objective (``--se
 one MLP per objective). Every objective gets its own GAE (truncation bootstraps from
 ``info["final_obs"]``, termination does not, except for the energy objective with
 ``--energy-terminal bootstrap``), its own advantage normalisation and its own clipped surrogate.
+Every actor update logs ``step/*``: the applied Adam step split exactly into its task and energy
+parts (momentum included) and each part's first-order change of the task loss (``Learner.step_parts``).
 
     python ppo_pegrad_go2.py --method pegrad                      # train (paper's settings)
     python ppo_pegrad_go2.py --resume runs/<dir>                  # continue a run exactly
@@ -45,6 +48,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import run_harness
+from sac_optim import adam_moments
 from envs.energy import ENERGY_MODES
 from envs.go2_protocols import ProtocolConfig, ProtocolFlags, format_protocols, run_protocols
 
@@ -107,6 +111,8 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """pegrad / pegrad-chain: g_E over every policy parameter (all, the paper's) or over the mean network only (mean: its log-std entries zeroed before the projection); the deployed policy is the mean, so the energy its exploration noise costs is not energy the robot spends"""
     task_ref: Literal["minibatch", "ema"] = "minibatch"
     """pegrad: what g_E is projected against: this minibatch's g_R (the paper) or `ema`, g_R averaged over the actor steps with Adam's beta1 (bias-corrected), a less noisy task direction (sac_pegrad.py's default); the cap stays this minibatch's ||g_R||"""
+    projection: Literal["gradient", "step"] = "gradient"
+    """pegrad: where Algorithm 1 projects: on the gradients handed to Adam (gradient, the paper's) or on the steps Adam takes (step: Adam steps on g_R alone, as the lambda-0 control does, and the energy step, Adam's first moment of g_E over that step's scale, is projected orthogonal to the task direction and capped at the task step's norm, so the applied energy step leaves the task loss unchanged to first order, momentum included; under plain SGD the two are the same)"""
     energy_value_coef: float = 1e-3
     """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
@@ -480,6 +486,8 @@ def validate(args: Args) -> None:
         run_harness.fail(f"--kp must be a finite number > 0 (N m/rad), got {args.kp}")
     if args.task_ref != "minibatch" and args.method != "pegrad":
         run_harness.fail(f"--task-ref {args.task_ref} needs --method pegrad, got --method {args.method}")
+    if args.projection != "gradient" and args.method != "pegrad":
+        run_harness.fail(f"--projection {args.projection} needs --method pegrad, got --method {args.method}")
     if args.energy_grad != "all" and args.method not in ("pegrad", "pegrad-chain"):
         run_harness.fail(f"--energy-grad {args.energy_grad} needs --method pegrad or pegrad-chain (a separate energy gradient), "
                          f"got --method {args.method}")
@@ -551,8 +559,9 @@ class Learner:
         offsets = np.cumsum([0] + [p.numel() for p in self.actor_params])
         i = next(i for i, p in enumerate(self.actor_params) if p is self.actor.log_std)
         self.log_std_slice = slice(int(offsets[i]), int(offsets[i + 1]))  # its entries in a flat actor gradient
-        self.gr_ema = torch.zeros(int(offsets[-1]), device=device)  # --task-ref ema: g_R's running average
+        self.gr_ema = torch.zeros(int(offsets[-1]), device=device)  # g_R's running average (--task-ref ema; step diagnostics)
         self.gr_ema_n = 0  # and its count (bias correction)
+        self.m_energy = torch.zeros(int(offsets[-1]), device=device)  # the energy parts' share of Adam's first moment
 
     lr = property(lambda self: self.actor_opt.param_groups[0]["lr"])
 
@@ -561,7 +570,8 @@ class Learner:
             g["lr"] = lr
 
     def state_dict(self) -> dict:
-        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n}
+        return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n,
+                "m_energy": self.m_energy.clone()}
 
     def load_state_dict(self, d: dict) -> None:
         for k in self.PARTS:
@@ -569,6 +579,8 @@ class Learner:
         if "gr_ema" in d:  # checkpoints from before --task-ref have none (and ran with minibatch)
             self.gr_ema.copy_(d["gr_ema"])
             self.gr_ema_n = int(d["gr_ema_n"])
+        if "m_energy" in d:  # older checkpoints: the energy share of the momentum restarts at 0 (diagnostics only)
+            self.m_energy.copy_(d["m_energy"])
 
     def task_ref(self, g_r: torch.Tensor) -> torch.Tensor:
         """``--task-ref ema``: fold g_R into its running average (Adam's beta1; a non-finite g_R, whose
@@ -578,6 +590,70 @@ class Learner:
             self.gr_ema.mul_(b1).add_(g_r, alpha=1 - b1)
             self.gr_ema_n += 1
         return self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)
+
+    def step_parts(self, g_top: torch.Tensor, clipped_energy: Optional[torch.Tensor], stepped: bool) -> dict:
+        """Right after the actor's Adam step: the step split exactly into its task and energy parts.
+
+        Adam's step is ``-lr m_hat / (sqrt(v_hat) + eps)`` and its first moment ``m`` is linear in
+        the gradients handed to it, so ``m = m_task + m_energy`` with ``m_energy`` the same average
+        of the (clipped) energy parts ``c (update - g_R)`` alone: ``delta_energy = -lr m_energy_hat
+        / (sqrt(v_hat) + eps)`` is the energy part of the parameter change, momentum included (what
+        earlier energy steps still move), and ``delta_task = delta - delta_energy``. Logged: their
+        first-order changes of the task loss, ``g . delta`` with this minibatch's ``g_top`` (``dLR_*``)
+        and with g_R's running average (``dLRavg_*``, a less noisy task direction), and the energy
+        part's share of the step's norm. ``clipped_energy``: None for the methods without an energy
+        part (then ``dLR_task`` is the whole step's; the lambda-0 control reads like PEGrad's task part).
+        """
+        b1 = self.actor_opt.param_groups[0]["betas"][0]
+        if stepped and clipped_energy is not None:
+            self.m_energy.mul_(b1).add_(clipped_energy, alpha=1 - b1)
+        if not stepped or not torch.isfinite(g_top).all():
+            return {}
+        g = self.actor_opt.param_groups[0]
+        beta2, eps, lr = g["betas"][1], g["eps"], g["lr"]
+        m, v, t = adam_moments(self.actor_opt, self.actor_params)
+        den = (v.double() / (1 - beta2 ** t)).sqrt() + eps
+        step = lambda mom: -lr * (mom.double() / (1 - b1 ** t)) / den  # noqa: E731
+        delta, d_e = step(m), step(self.m_energy)
+        d_t, gt = delta - d_e, g_top.double()
+        avg = (self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)).double()
+        out = {"dLR_task": gt @ d_t, "dLRavg_task": avg @ d_t}
+        if clipped_energy is not None:
+            out.update(dLR_energy=gt @ d_e, dLRavg_energy=avg @ d_e,
+                       energy_share=d_e.norm() / delta.norm().clamp_min(1e-30))
+        return {f"step/{k}": x.float() for k, x in out.items()}
+
+    def energy_step(self, g_e: torch.Tensor, g_top: torch.Tensor, ref: torch.Tensor, delta_task: torch.Tensor,
+                    max_norm: float) -> dict:
+        """``--projection step``, after Adam's step on g_R alone (``delta_task``): Algorithm 1 on the steps.
+
+        The energy step is Adam's: ``m_energy``, the beta1 average of the clipped g_E, over the
+        denominator ``sqrt(v_hat) + eps`` of the task step just taken (its per-coordinate scale).
+        It is projected orthogonal to ``ref`` (g_R or its running average, ``--task-ref``), rescaled
+        to at most ``||delta_task||`` and added to the parameters: ``ref . delta_energy = 0``, so it
+        leaves the task loss unchanged to first order. A non-finite g_E adds no energy step (and
+        leaves ``m_energy`` as it was). Returns the step diagnostics of :meth:`step_parts`.
+        """
+        if not torch.isfinite(g_e).all():
+            return {}
+        g = self.actor_opt.param_groups[0]
+        (b1, beta2), eps, lr = g["betas"], g["eps"], g["lr"]
+        self.m_energy.mul_(b1).add_(g_e * (max_norm / (g_e.norm() + 1e-6)).clamp(max=1.0), alpha=1 - b1)
+        _, v, t = adam_moments(self.actor_opt, self.actor_params)
+        den = (v.double() / (1 - beta2 ** t)).sqrt() + eps
+        d_e = -lr * (self.m_energy.double() / (1 - b1 ** t)) / den
+        r, d_t = ref.double(), delta_task.double()
+        d_e -= (r @ d_e) / (r @ r).clamp_min(1e-300) * r
+        n_t, n_e = d_t.norm(), d_e.norm()
+        d_e *= (n_t / n_e.clamp_min(1e-300)).clamp(max=1.0)
+        with torch.no_grad():
+            for p, x in zip(self.actor_params, d_e.to(delta_task.dtype).split([p.numel() for p in self.actor_params])):
+                p.add_(x.view_as(p))
+        gt, avg = g_top.double(), (self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)).double()
+        out = {"dLR_task": gt @ d_t, "dLRavg_task": avg @ d_t, "dLR_energy": gt @ d_e,
+               "dLRavg_energy": avg @ d_e, "energy_share": d_e.norm() / (d_t + d_e).norm().clamp_min(1e-30),
+               "rescale_frac": (n_e > n_t).double()}
+        return {f"step/{k}": x.float() for k, x in out.items()}
 
 
 class Rollout:
@@ -688,11 +764,15 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
         flat = flat_grads([top_loss] + [pg[k] for k in range(1, K)], L.actor_params)
         if args.energy_grad == "mean":  # the energy gradient shapes the deployed (mean) policy, not the exploration noise
             flat[objs.index("energy")][L.log_std_slice] = 0.0
+        avg = L.task_ref(flat[0])  # g_R's running average: the step diagnostics' task direction
         if K == 2:
-            ref = L.task_ref(flat[0]) if args.task_ref == "ema" else None
+            ref = avg if args.task_ref == "ema" else None
             update, st = pegrad_project(flat[0], flat[1], ref=ref)
-            out.update({"pegrad/cos_gr_ge": st["cos"], "pegrad/norm_gr": st["norm_gr"], "pegrad/norm_ge": st["norm_ge"],
-                        "pegrad/norm_ge_perp": st["norm_ge_perp"], "pegrad/rescale_frac": st["rescaled"]})
+            out.update({"pegrad/cos_gr_ge": st["cos"], "pegrad/norm_gr": st["norm_gr"], "pegrad/norm_ge": st["norm_ge"]})
+            if args.projection == "step":  # Adam steps on g_R; the energy step is projected after it (Learner.energy_step)
+                update = flat[0]
+            else:
+                out.update({"pegrad/norm_ge_perp": st["norm_ge_perp"], "pegrad/rescale_frac": st["rescaled"]})
             if ref is not None:
                 out["pegrad/cos_gr_ref"] = st["cos_gr_ref"]
         else:
@@ -704,10 +784,24 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
                         "pegrad/norm_ge_perp": dg["perp_norms"][-1], "pegrad/rescale_frac": dg["rescaled"][-1]})
         for p, g in zip(L.actor_params, update.split([p.numel() for p in L.actor_params])):
             p.grad = g.view_as(p).clone()
+        g_top, energy_part = flat[0], update - flat[0]
     else:
         top_loss.backward()
-    nn.utils.clip_grad_norm_(L.actor_params, args.max_grad_norm)
-    out["skipped_updates"] = float(not run_harness.step_if_finite(L.actor_opt, L.actor_params))
+        g_top = torch.cat([p.grad.reshape(-1) for p in L.actor_params])
+        L.task_ref(g_top)
+        energy_part = None
+    norm = nn.utils.clip_grad_norm_(L.actor_params, args.max_grad_norm)
+    clip = (args.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)  # the factor clip_grad_norm_ applied
+    before = torch.cat([p.detach().reshape(-1) for p in L.actor_params]) if args.projection == "step" else None
+    stepped = run_harness.step_if_finite(L.actor_opt, L.actor_params)
+    out["skipped_updates"] = float(not stepped)
+    out["step/clip_scale"] = clip.detach()
+    if args.projection == "step":
+        if stepped:
+            delta_task = torch.cat([p.detach().reshape(-1) for p in L.actor_params]) - before
+            out.update(L.energy_step(flat[1], g_top, avg if args.task_ref == "ema" else g_top, delta_task, args.max_grad_norm))
+    else:
+        out.update(L.step_parts(g_top, None if energy_part is None else clip * energy_part, stepped))
     return out
 
 
@@ -752,7 +846,7 @@ def log_iteration(writer, step: int, update_logs: dict, buf: Rollout, style, L: 
     means = {k: torch.stack([torch.as_tensor(x, dtype=torch.float32) for x in v]).mean().item()
              for k, v in update_logs.items()}
     for k, v in means.items():
-        writer.add_scalar(k if k.startswith("pegrad/") else (f"disc/{k[5:]}" if k.startswith("disc_acc") else f"losses/{k}"), v, step)
+        writer.add_scalar(k if k.startswith(("pegrad/", "step/")) else (f"disc/{k[5:]}" if k.startswith("disc_acc") else f"losses/{k}"), v, step)
     acc = 0.5 * (means["disc_acc_demo"] + means["disc_acc_policy"])
     sps = int(times["steps"] / max(times["train"], 1e-9))  # training only (evaluations excluded)
     for tag, v in (("losses/skipped_updates", totals["skipped_updates"]), ("charts/physics_resets", totals["physics_resets"]),

@@ -11,6 +11,8 @@ identical lines three times. What is here:
 * :func:`adam_step`, :func:`step_diagnostics` -- the parameter change Adam would apply and its
   first-order effects on L_R and L_E (the ``pegrad/step_*`` diagnostics);
 * :func:`adam_init`, :func:`adam_moments`, :func:`all_finite`, :func:`unflatten`, :func:`assign_flat_grad`.
+
+``ppo_pegrad_go2.py`` reads its torch Adam's state with :func:`adam_moments` too (its ``step/*`` diagnostics).
 """
 
 from __future__ import annotations

@@ -268,7 +268,9 @@ def test_end_to_end_each_method(tmp_path, method):
     assert steps == [64, 128]  # two PPO updates, logged at the env step
     need = {"charts/SPS", "losses/entropy", "losses/approx_kl", "losses/disc_loss", "losses/disc_grad_penalty",
             "disc/accuracy", "disc/acc_demo", "disc/acc_policy", "charts/style_reward", "charts/energy_per_step",
-            "losses/value_loss_task"}
+            "losses/value_loss_task", "step/dLR_task", "step/dLRavg_task", "step/clip_scale"}
+    if method in ("pegrad", "pegrad-chain"):
+        need |= {"step/dLR_energy", "step/dLRavg_energy", "step/energy_share"}
     if method in ("pegrad", "lambda", "pegrad-chain"):
         need |= {"losses/value_loss_energy"}
     if method in ("pegrad", "pegrad-chain"):
@@ -447,6 +449,103 @@ def test_task_ref_ema_projects_against_the_running_average_and_caps_by_g_r():
     assert L.state_dict()["gr_ema_n"] == 2
 
 
+@pytest.mark.parametrize("method", ["pegrad", "lambda"])
+def test_step_parts_split_the_applied_adam_step_exactly(monkeypatch, method):
+    """Learner.step_parts: delta_task + delta_energy is the parameter change Adam applied, delta_energy
+    is Adam's step of the clipped energy parts alone (their beta1 average, with the momentum of
+    earlier updates), and the logged dLR_* are g . delta; the lambda control has no energy part."""
+    from envs.go2 import load_demos
+    seen = []
+    real = P.pegrad_project
+
+    def spy(*a, **k):
+        update, stats = real(*a, **k)
+        seen.append(update - a[0])  # the energy part, before the clip
+        return update, stats
+    monkeypatch.setattr(P, "pegrad_project", spy)
+    torch.manual_seed(0)
+    objs = P.OBJECTIVES[method]
+    args = P.Args(method=method, lam=0.0, actor_hidden=(16,), critic_hidden=(16,), disc_hidden=(16,), max_grad_norm=0.05)
+    L = P.Learner(args, 48, 12, load_demos(None), len(objs), "cpu")
+    g, B = torch.Generator().manual_seed(1), 64
+    m_e = torch.zeros(L.m_energy.numel(), dtype=torch.float64)
+    for it in range(3):
+        with torch.no_grad():
+            obs = torch.randn(B, 48, generator=g)
+            d = L.actor.dist(obs)
+            act = d.sample()
+        mb = {"obs": obs, "act": act, "logp": d.log_prob(act).sum(-1) - 0.05, "adv": torch.randn(B, len(objs), generator=g)}
+        before = torch.cat([p.detach().reshape(-1) for p in L.actor_params]).double()
+        out = P.update_actor(L, args, mb, objs, 0.02)
+        after = torch.cat([p.detach().reshape(-1) for p in L.actor_params]).double()
+        clip = float(out["step/clip_scale"])
+        assert 0 < clip < 1  # the tiny max_grad_norm makes the clip bind, so the clipped energy part is what counts
+        st = L.actor_opt.state[L.actor_params[0]]
+        b1, b2 = L.actor_opt.param_groups[0]["betas"]
+        t, lr, eps = float(st["step"]), L.lr, L.actor_opt.param_groups[0]["eps"]
+        v = torch.cat([L.actor_opt.state[p]["exp_avg_sq"].reshape(-1) for p in L.actor_params]).double()
+        den = (v / (1 - b2 ** t)).sqrt() + eps
+        if method == "pegrad":
+            m_e = b1 * m_e + (1 - b1) * clip * seen[-1].double()
+            d_e = -lr * m_e / (1 - b1 ** t) / den
+            assert torch.allclose(L.m_energy.double(), m_e, rtol=1e-5, atol=1e-9)
+            d_t = (after - before) - d_e
+            assert float(out["step/energy_share"]) == pytest.approx(float(d_e.norm() / (after - before).norm()), rel=1e-3)
+            assert float(d_e.norm()) > 0.1 * float(d_t.norm())  # a real energy part, not a zero split
+        else:
+            assert "step/dLR_energy" not in out and float(L.m_energy.abs().max()) == 0.0
+            d_t = after - before
+        avg = (L.gr_ema / (1 - b1 ** L.gr_ema_n)).double()
+        assert float(out["step/dLRavg_task"]) == pytest.approx(float(avg @ d_t), rel=1e-3, abs=1e-9)
+        if method == "pegrad":
+            assert float(out["step/dLRavg_energy"]) == pytest.approx(float(avg @ d_e), rel=1e-3, abs=1e-9)
+    assert float(out["step/dLR_task"]) < 0  # the task part descends this minibatch's task loss
+
+
+@pytest.mark.parametrize("task_ref", ["minibatch", "ema"])
+def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypatch, task_ref):
+    """--projection step: the parameters move by Adam's step on the clipped g_R alone (what torch's Adam
+    does with it) plus an energy step orthogonal to the task direction (g_R, or its running average)
+    and no longer than the task step; each update's logged dLR_energy is that step's g_R . delta."""
+    import copy
+    from envs.go2 import load_demos
+    seen = []
+    real = P.pegrad_project
+
+    def spy(*a, **k):
+        seen.append((a[0].clone(), a[1].clone()))
+        return real(*a, **k)
+    monkeypatch.setattr(P, "pegrad_project", spy)
+    torch.manual_seed(0)
+    objs = P.OBJECTIVES["pegrad"]
+    args = P.Args(method="pegrad", projection="step", task_ref=task_ref, actor_hidden=(16,), critic_hidden=(16,),
+                  disc_hidden=(16,), max_grad_norm=0.05)
+    L = P.Learner(args, 48, 12, load_demos(None), 2, "cpu")
+    g, B, rescaled = torch.Generator().manual_seed(1), 64, []
+    flat = lambda m: torch.cat([p.detach().reshape(-1) for p in m.actor_params]).double()  # noqa: E731
+    for it in range(4):
+        with torch.no_grad():
+            obs = torch.randn(B, 48, generator=g)
+            d = L.actor.dist(obs)
+            act = d.sample()
+        mb = {"obs": obs, "act": act, "logp": d.log_prob(act).sum(-1) - 0.05, "adv": torch.randn(B, 2, generator=g)}
+        twin = copy.deepcopy(L)  # takes Adam's step on the clipped g_R alone
+        out = P.update_actor(L, args, mb, objs, 0.02)
+        g_r, g_e = seen[-1]
+        for p, x in zip(twin.actor_params, (g_r * (0.05 / (g_r.norm() + 1e-6)).clamp(max=1)).split([p.numel() for p in twin.actor_params])):
+            p.grad = x.view_as(p).clone()
+        before = flat(twin)
+        twin.actor_opt.step()
+        d_t, d_e = flat(twin) - before, flat(L) - flat(twin)
+        ref = (L.gr_ema / (1 - 0.9 ** L.gr_ema_n)).double() if task_ref == "ema" else g_r.double()
+        assert abs(float(ref @ d_e)) < 1e-4 * float(ref.norm() * d_e.norm())
+        assert float(d_e.norm()) <= float(d_t.norm()) * (1 + 1e-5) and float(d_e.norm()) > 0.05 * float(d_t.norm())
+        assert float(out["step/dLR_energy"]) == pytest.approx(float(g_r.double() @ d_e), rel=1e-3, abs=1e-9)
+        rescaled.append(float(out["step/rescale_frac"]))
+        assert "pegrad/rescale_frac" not in out and "pegrad/cos_gr_ge" in out
+    assert max(rescaled) == 1.0  # the cap was exercised
+
+
 # ------------------------------------------------------------------------------ CLI
 @pytest.mark.parametrize("argv, needle", [
     (["--method", "sgd"], "valid choices: pegrad, lambda, penalty, pegrad-chain"),
@@ -457,6 +556,7 @@ def test_task_ref_ema_projects_against_the_running_average_and_caps_by_g_r():
     (["--num-envs", "6", "--num-steps", "1", "--num-minibatches", "4"], "divisible"),
     (["--method", "penalty", "--energy-grad", "mean"], "--energy-grad mean needs --method pegrad or pegrad-chain"),
     (["--method", "lambda", "--task-ref", "ema"], "--task-ref ema needs --method pegrad"),
+    (["--method", "pegrad-chain", "--projection", "step"], "--projection step needs --method pegrad"),
 ])
 def test_bad_cli_in_process(argv, needle):
     with pytest.raises(SystemExit) as e:
