@@ -9,7 +9,8 @@ identical lines three times. What is here:
   the default PEGrad);
 * :func:`adam_precond` -- the diagonal metric of Adam's next step (``--projection adam``);
 * :func:`adam_step`, :func:`step_diagnostics` -- the parameter change Adam would apply and its
-  first-order effects on L_R and L_E (the ``pegrad/step_*`` diagnostics);
+  first-order effects on L_R and L_E (the ``pegrad/step_*`` diagnostics); :func:`momentum_split`,
+  the same step split exactly into task and energy parts with Adam's momentum (``pegrad/mom_*``);
 * :func:`adam_init`, :func:`adam_moments`, :func:`all_finite`, :func:`unflatten`, :func:`assign_flat_grad`.
 
 ``ppo_pegrad_go2.py`` reads its torch Adam's state with :func:`adam_moments` too (its ``step/*`` diagnostics).
@@ -72,6 +73,39 @@ def step_diagnostics(opt, params, g_r, g_e, update, parts: dict, v_grad: torch.T
         "norm_ge_entropy": nh, "norm_ge_critic": nc, "cos_ge_parts": d(h, c) / (nh * nc).clamp_min(eps),
     }
     return {k: v.float() for k, v in out.items()}
+
+
+def momentum_split(opt: torch.optim.Adam, params, g_r, update, m_energy_next, v_grad=None,
+                   ref: torch.Tensor | None = None, eps: float = 1e-30) -> dict:
+    """Adam's next step for ``update`` split exactly into its task and energy parts, momentum included.
+
+    Adam's first moment is linear in the gradients it is handed, so ``m = m_task + m_energy`` with
+    ``m_energy`` the same beta1 average of the energy parts ``update - g_R`` alone (``m_energy_next``:
+    that average with this update's part folded in). The step ``-lr m_hat / (sqrt(v_hat) + eps)``
+    then splits into ``delta_energy = -lr m_energy_hat / (sqrt(v_hat) + eps)`` -- what this and every
+    earlier energy part still moves -- and ``delta_task = delta - delta_energy``. Unlike
+    :func:`step_diagnostics`' ``step_dLR_energy`` (this update's energy part only, a ``1 - beta1``
+    share of it), this is the whole energy part of the step. Returns ``mom_dLR_task = g_R .
+    delta_task``, ``mom_dLR_energy = g_R . delta_energy``, the same against ``ref`` (g_R's running
+    average, ``mom_dLRref_*``) when given, and ``mom_energy_share = ||delta_energy|| / ||delta||``.
+    """
+    g = opt.param_groups[0]
+    (beta1, beta2), eps_adam, lr = g["betas"], g["eps"], g["lr"]
+    m, v, step = adam_moments(opt, params)
+    t = step + 1
+    vg = update if v_grad is None else v_grad
+    m = (beta1 * m + (1 - beta1) * update).double()
+    v = (beta2 * v + (1 - beta2) * vg * vg).double()
+    den = (v / (1 - beta2 ** t)).sqrt() + eps_adam
+    delta = -lr * m / (1 - beta1 ** t) / den
+    d_e = -lr * m_energy_next.double() / (1 - beta1 ** t) / den
+    d_t, r = delta - d_e, g_r.double()
+    out = {"mom_dLR_task": r @ d_t, "mom_dLR_energy": r @ d_e,
+           "mom_energy_share": torch.linalg.vector_norm(d_e) / torch.linalg.vector_norm(delta).clamp_min(eps)}
+    if ref is not None:
+        q = ref.double()
+        out.update(mom_dLRref_task=q @ d_t, mom_dLRref_energy=q @ d_e)
+    return {k: x.float() for k, x in out.items()}
 
 
 def adam_precond(opt: torch.optim.Adam, params, g_r: torch.Tensor) -> torch.Tensor:

@@ -15,7 +15,8 @@ most ||g_R||, and g_R + g_E_perp is handed to Adam as the gradient
 the orthogonality and the norm cap hold in the metric of Adam's diagonal
 preconditioner P (``g_R . P g_E_perp = 0``), so the step Adam applies has an
 energy part that leaves L_R unchanged to first order (the plain projection's
-does not: Adam rescales each coordinate). ``--energy-units normalised`` puts
+does not: Adam rescales each coordinate); ``--projection step`` projects Adam's steps instead of
+the gradients (``energy_step``: momentum included). ``--energy-units normalised`` puts
 Q_e / s in L_E (s: the warm-up mean energy per step), which makes the update
 independent of the units energy is measured in. ``--energy-grad mean`` lets the
 energy critic move the policy's mean action only; ``--task-ref ema`` projects g_E
@@ -57,7 +58,7 @@ import run_harness
 import sac_common
 from envs.energy import ENERGY_MODES
 from sac_common import ObsNormalizer, ReplayBuffer, log_scalars, make_env, normalize
-from sac_optim import adam_apply, adam_init, adam_precond, all_finite, step_diagnostics, unflatten
+from sac_optim import adam_apply, adam_init, adam_moments, adam_precond, all_finite, momentum_split, step_diagnostics, unflatten
 
 SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
@@ -129,8 +130,8 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     predicts the energy of the deterministic policy that evaluation runs"""
     energy_warmup: int = 0
     """ramp the projected energy step in linearly over this many actor updates (0: full size from the first)"""
-    projection: Literal["plain", "adam"] = "plain"
-    """`plain` (Algorithm 1) or `adam`: orthogonal to g_R and norm-capped in Adam's preconditioned metric"""
+    projection: Literal["plain", "adam", "step"] = "plain"
+    """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and Adam's step of g_E is projected orthogonal to the task direction and capped at the task step's norm)"""
     task_ref: Literal["minibatch", "ema"] = "ema"
     """what g_E is projected against and capped by: `minibatch` g_R (the paper) or `ema`, g_R averaged
     over updates with Adam's beta1 (bias-corrected), a less noisy task direction (docs/cpu_fidelity.md)"""
@@ -454,6 +455,7 @@ class Learner:
         self.skipped = torch.zeros((), dtype=torch.long, device=device)  # updates skipped for a NaN/inf
         self.gr_ema = torch.zeros(sum(p.numel() for p in self.actor_params), device=device)
         self.gr_ema_n = torch.zeros((), device=device)  # its count, for the bias correction
+        self.m_energy = torch.zeros_like(self.gr_ema)  # the energy parts' share of Adam's first moment (pegrad/mom_*)
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             adam_init(o)  # Adam's state made up front: the updates change it in place
@@ -468,7 +470,7 @@ class Learner:
 
     def state_dict(self) -> dict:
         return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone(),
-                "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n.clone()}
+                "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n.clone(), "m_energy": self.m_energy.clone()}
 
     def load_state_dict(self, c: dict) -> None:
         for k in self.PARTS:
@@ -477,6 +479,8 @@ class Learner:
         if "gr_ema" in c:  # checkpoints from before --task-ref have none (and ran with minibatch)
             self.gr_ema.copy_(c["gr_ema"])
             self.gr_ema_n.copy_(c["gr_ema_n"])
+        if "m_energy" in c:  # older checkpoints: restarts at 0 (a diagnostic; ~20 actor updates to forget)
+            self.m_energy.copy_(c["m_energy"])
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             adam_init(o)
@@ -521,6 +525,44 @@ def task_ref_ema(agent: Learner, g_r: torch.Tensor) -> torch.Tensor:
     return agent.gr_ema / (1 - b1 ** agent.gr_ema_n).clamp_min(1 - b1)
 
 
+def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch.Tensor | None, ok: torch.Tensor,
+                ramp: torch.Tensor | None) -> tuple[torch.Tensor, dict]:
+    """``--projection step``: Algorithm 1 on the steps Adam takes, not on the gradients it is handed.
+
+    Adam steps on g_R alone (its second moment from g_R, as ``--second-moment task``): ``delta_task``.
+    The energy step is Adam's too: ``m_energy``, the beta1 average of g_E, over the same
+    denominator ``sqrt(v_hat) + eps``. It is projected orthogonal to the task direction (``ref``,
+    ``--task-ref ema``, else g_R) and rescaled to at most ``||delta_task||``, so it leaves L_R
+    unchanged to first order, momentum and per-coordinate scaling included (which the plain
+    projection's energy part does not: ``pegrad/mom_*``). Returns ``(delta_energy, stats)``; the
+    caller takes Adam's step on g_R and adds ``delta_energy`` where ``ok``. Under plain SGD this is
+    Algorithm 1. Branch-free, as the rest of the update.
+    """
+    opt = agent.actor_optimizer
+    g = opt.param_groups[0]
+    (b1, b2), eps, lr = g["betas"], g["eps"], g["lr"]
+    m, v, step = adam_moments(opt, agent.actor_params)
+    t = step + 1
+    den = ((b2 * v + (1 - b2) * g_r * g_r).double() / (1 - b2 ** t)).sqrt() + eps
+    d_t = -lr * (b1 * m + (1 - b1) * g_r).double() / (1 - b1 ** t) / den
+    ok_e = ok & torch.isfinite(g_e).all()
+    agent.m_energy.copy_(torch.where(ok_e, b1 * agent.m_energy + (1 - b1) * g_e, agent.m_energy))
+    d_e = -lr * agent.m_energy.double() / (1 - b1 ** t) / den
+    r = (g_r if ref is None else ref).double()
+    d_e = d_e - (r @ d_e) / (r @ r).clamp_min(1e-300) * r
+    n_t, n_e = torch.linalg.vector_norm(d_t), torch.linalg.vector_norm(d_e)
+    d_e = d_e * (n_t / n_e.clamp_min(1e-300)).clamp(max=1.0)
+    if ramp is not None:
+        d_e = d_e * ramp
+    d_e = torch.where(ok_e, d_e, 0.0)
+    gr = g_r.double()
+    st = {"rescaled": (n_e > n_t).double(), "mom_dLR_task": gr @ d_t, "mom_dLR_energy": gr @ d_e,
+          "mom_energy_share": torch.linalg.vector_norm(d_e) / torch.linalg.vector_norm(d_t + d_e).clamp_min(1e-30)}
+    if ref is not None:
+        st.update(mom_dLRref_task=r @ d_t, mom_dLRref_energy=r @ d_e)
+    return d_e.to(g_r.dtype), {k: x.float() for k, x in st.items()}
+
+
 def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     """PEGrad: g_R and g_E from one forward pass, projected, handed to Adam; then alpha (--autotune)."""
     args, n_obs = agent.args, normalize(data["obs"], obs_stats)
@@ -536,12 +578,24 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
         ramp = (agent.actor_optimizer.state[agent.actor_params[0]]["step"] / args.energy_warmup).clamp(max=1.0)
         update, st["energy_ramp"] = g_r + ramp * (update - g_r), ramp
     v_grad = g_r if args.second_moment == "task" else None  # what Adam's per-coordinate step size comes from
-    if diagnose:
-        st.update(step_diagnostics(agent.actor_optimizer, agent.actor_params, g_r, g_e, update, parts, v_grad))
-    grads = unflatten(agent.actor_params, update)
-    ok = all_finite(grads)
-    adam_apply(agent.actor_optimizer, agent.actor_params, grads, ok,
-               None if v_grad is None else unflatten(agent.actor_params, v_grad))
+    if args.projection == "step":  # Adam steps on g_R; its step of g_E is projected after it (energy_step)
+        ok = all_finite(unflatten(agent.actor_params, g_r))
+        d_e, step_st = energy_step(agent, g_r, g_e, ref, ok, st.get("energy_ramp"))
+        st = {k: v for k, v in st.items() if k not in ("norm_ge_perp", "rescaled")} | step_st
+        adam_apply(agent.actor_optimizer, agent.actor_params, unflatten(agent.actor_params, g_r), ok)
+        with torch.no_grad():
+            torch._foreach_add_(agent.actor_params, unflatten(agent.actor_params, d_e))
+    else:
+        grads = unflatten(agent.actor_params, update)
+        ok = all_finite(grads)
+        b1 = agent.actor_optimizer.param_groups[0]["betas"][0]
+        m_energy = torch.where(ok, b1 * agent.m_energy + (1 - b1) * (update - g_r), agent.m_energy)
+        if diagnose:
+            st.update(step_diagnostics(agent.actor_optimizer, agent.actor_params, g_r, g_e, update, parts, v_grad))
+            st.update(momentum_split(agent.actor_optimizer, agent.actor_params, g_r, update, m_energy, v_grad, ref))
+        agent.m_energy.copy_(m_energy)
+        adam_apply(agent.actor_optimizer, agent.actor_params, grads, ok,
+                   None if v_grad is None else unflatten(agent.actor_params, v_grad))
     if args.autotune:
         alpha_loss = (-agent.log_alpha.exp() * (logp + agent.target_entropy)).mean()
         grad_alpha = torch.autograd.grad(alpha_loss, [agent.log_alpha])

@@ -597,7 +597,7 @@ DIAG_PREFIXES = ("pegrad/", "pcgrad/")
 DIAG_ORDER = ("cos_gr_ge", "norm_gr", "norm_ge", "norm_ge_perp", "rescale_frac", "conflict_frac", "norm_ref",
               "cos_gr_ref", "norm_ge_entropy", "norm_ge_critic", "cos_ge_parts", "step_cos_gr_denergy",
               "step_energy_raises_LE", "step_energy_moves_LR", "step_dLE_energy", "step_dLE_task", "step_dLR_energy",
-              "step_dLR_task")
+              "step_dLR_task", "mom_energy_share", "mom_dLR_energy", "mom_dLR_task", "mom_dLRref_energy", "mom_dLRref_task")
 DIAG_TAIL = ("charts/SPS",)
 DIAG_HELP = {
     "charts/episodic_energy_per_step": "energy per step of the training episodes (exploration noise included)",
@@ -617,6 +617,11 @@ DIAG_HELP = {
     "step_dLE_task": "first-order change of L_E by the applied task step (Adam's momentum included)",
     "step_dLR_energy": "first-order change of L_R by the applied energy step",
     "step_dLR_task": "first-order change of L_R by the applied task step",
+    "mom_energy_share": "‖energy part of Adam's step, momentum included‖ / ‖step‖ (the first moment split exactly)",
+    "mom_dLR_energy": "first-order change of L_R by that energy part (this and every earlier update's energy part)",
+    "mom_dLR_task": "first-order change of L_R by the rest of the step (the task parts' momentum)",
+    "mom_dLRref_energy": "the energy part's change of L_R along g_R's running average (--task-ref ema)",
+    "mom_dLRref_task": "the task part's change of L_R along g_R's running average (--task-ref ema)",
     "charts/SPS": "env steps per second",
 }
 

@@ -404,3 +404,51 @@ def test_energy_twin_mean_is_autograd_of_its_loss():
     l_e = s * (0.5 * (q[2] + q[3])).mean() + alpha * logp.mean()
     torch.testing.assert_close(g_e, flat_grad(l_e, params), rtol=1e-10, atol=1e-12)
     assert float((g_e - g_e_max).norm()) > 1e-6 * float(g_e.norm())
+
+
+@pytest.mark.parametrize("task_ref", ["minibatch", "ema"])
+def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(monkeypatch, task_ref):
+    """--projection step: the actor moves by Adam's step on g_R alone (what adam_step predicts, v from
+    g_R) plus Adam's step of g_E's running average, orthogonal to the task direction (g_R, or its
+    running average with --task-ref ema) and no longer than the task step; the logged mom_dLR_energy
+    is g_R . that energy step (0 for minibatch)."""
+    from tests.test_sac_compile import built
+
+    seen = []
+    real = sac_pegrad.pegrad_project
+
+    def spy(g_r, g_e, precond=None, ref=None, **k):
+        seen.append((g_r.clone(), g_e.clone(), None if ref is None else ref.clone()))
+        return real(g_r, g_e, precond, ref, **k)
+
+    monkeypatch.setattr(sac_pegrad, "pegrad_project", spy)
+    args, L, rb, stats = built(sac_pegrad, "mlp", False, projection="step", task_ref=task_ref)
+    flat = lambda: torch.cat([p.detach().reshape(-1) for p in L.actor_params]).double()  # noqa: E731
+    m_e, fired = torch.zeros(L.m_energy.numel(), dtype=torch.float64), []
+    m_r = torch.zeros_like(m_e)
+    for k in range(5):
+        batch = rb.sample(args.batch_size)
+        before = flat()
+        out = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
+        g_r, g_e, ref = seen[-1]
+        # Adam's task step, from its moments after the step (they saw g_R alone)
+        m_e = 0.9 * m_e + 0.1 * g_e.double()
+        st = L.actor_optimizer.state[L.actor_params[0]]
+        t = float(st["step"])
+        v = torch.cat([L.actor_optimizer.state[p]["exp_avg_sq"].reshape(-1) for p in L.actor_params]).double()
+        m = torch.cat([L.actor_optimizer.state[p]["exp_avg"].reshape(-1) for p in L.actor_params]).double()
+        m_r = 0.9 * m_r + 0.1 * g_r.double()
+        torch.testing.assert_close(m, m_r, rtol=1e-5, atol=1e-9)  # Adam's moments saw g_R alone
+        den = (v / (1 - 0.999 ** t)).sqrt() + 1e-8
+        d_t = -3e-4 * m / (1 - 0.9 ** t) / den
+        d_e = flat() - before - d_t
+        r = (g_r if ref is None else ref).double()
+        assert abs(float(r @ d_e)) < 1e-5 * float(r.norm() * d_e.norm())
+        assert float(d_e.norm()) <= float(d_t.norm()) * (1 + 1e-4) and float(d_e.norm()) > 0.05 * float(d_t.norm())
+        raw = -3e-4 * m_e / (1 - 0.9 ** t) / den  # the energy step before the projection: its direction's source
+        assert float(torch.nn.functional.cosine_similarity(raw - (r @ raw) / (r @ r) * r, d_e, dim=0)) > 0.999
+        tol = 1e-4 * float(g_r.norm() * d_e.norm())  # d_e is a float32 difference of parameters
+        assert float(out["pegrad/mom_dLR_energy"]) == pytest.approx(float(g_r.double() @ d_e), rel=1e-3, abs=tol)
+        fired.append(float(out["pegrad/rescale_frac"]))
+        assert "pegrad/norm_ge_perp" not in out
+    assert max(fired) == 1.0

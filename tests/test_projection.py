@@ -319,3 +319,38 @@ def test_step_diagnostics_split_the_update_into_task_and_energy_steps():
                                rtol=1e-5, atol=1e-9)
     torch.testing.assert_close(st["step_dLE_task"].double(), g_e @ sac_optim.adam_step(opt, [p], g_r),
                                rtol=1e-5, atol=1e-9)
+
+
+def test_momentum_split_is_the_step_of_the_energy_parts_alone():
+    """sac_optim.momentum_split: with Adam's state after updates g_R_k + e_k, the energy part of the
+    next step is -lr m_e_hat / (sqrt(v_hat) + eps), m_e the beta1 average of the e_k alone, and the
+    task and energy parts add up to the step Adam then applies (momentum included: the energy parts
+    of earlier updates are in it, which step_diagnostics' single-update split leaves in the task part)."""
+    import sac_optim
+
+    torch.manual_seed(0)
+    n = 9
+    p = torch.nn.Parameter(torch.randn(n, dtype=torch.float64))
+    opt = torch.optim.Adam([p], lr=1e-3)
+    sac_optim.adam_init(opt)
+    m_e = torch.zeros(n, dtype=torch.float64)
+    for k in range(5):
+        g_r, e = torch.randn(n, dtype=torch.float64), 3 * torch.randn(n, dtype=torch.float64)
+        update = g_r + e
+        m_e = 0.9 * m_e + 0.1 * e
+        st = sac_optim.momentum_split(opt, [p], g_r, update, m_e, ref=2 * g_r)
+        before = p.detach().clone()
+        sac_optim.adam_apply(opt, [p], [update], torch.tensor(True))
+        delta = p.detach() - before
+        v = opt.state[p]["exp_avg_sq"]
+        t = k + 1
+        d_e = -1e-3 * (m_e / (1 - 0.9 ** t)) / ((v / (1 - 0.999 ** t)).sqrt() + 1e-8)
+        torch.testing.assert_close(st["mom_dLR_energy"].double(), g_r @ d_e, rtol=1e-5, atol=1e-12)
+        torch.testing.assert_close(st["mom_dLR_task"].double() + st["mom_dLR_energy"].double(), g_r @ delta,
+                                   rtol=1e-5, atol=1e-12)
+        torch.testing.assert_close(st["mom_dLRref_energy"].double(), 2 * g_r @ d_e, rtol=1e-5, atol=1e-12)
+        assert float(st["mom_energy_share"]) == pytest.approx(float(d_e.norm() / delta.norm()), rel=1e-5)
+    # the single-update split sees only this update's (1 - beta1) share of the energy momentum
+    one = sac_optim.step_diagnostics(opt, [p], g_r, g_r, update, {"entropy": g_r, "energy_critic": g_r})
+    full = sac_optim.momentum_split(opt, [p], g_r, update, 0.9 * m_e + 0.1 * e)
+    assert abs(float(one["step_dLR_energy"])) < abs(float(full["mom_dLR_energy"]))
