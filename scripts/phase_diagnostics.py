@@ -23,7 +23,8 @@ relative bias against the Monte-Carlo energy of the evaluated episodes (``eval/q
 PEGrad's ``pegrad/*``: how often the cap binds (``rescale_frac``), the cosine of the minibatch g_R
 with its running average (``cos_gr_ref``, ``--task-ref ema`` only), the norms, the applied energy
 step's first-order effects on L_R and L_E (sac_optim.py's ``step_*``), and the ratio
-``step_dLR_energy / |step_dLR_task|``:
+``step_dLR_energy / |step_dLR_task|`` (and ``mom_dLR_energy / |mom_dLR_task|``, the same with Adam's
+momentum included, along g_R and along its running average):
 at each logged point, the energy step's first-order change of L_R over the size of the task step's
 (positive: the energy step undoes that share of the task step's progress). Base (``sac_lambda.py``)
 logs no ``pegrad/*``: its rows show the same task's learning phase for comparison.
@@ -63,6 +64,10 @@ ROWS = (
                                                          "> 10 % of the applied task step's change"),
     ("dL_R ratio, E/task", "derived/dLR_ratio", "first-order change of L_R by the applied energy step over the "
                                                     "size of the task step's change, per logged point"),
+    ("dL_R ratio, E/task, momentum", "derived/mom_ratio", "the same with Adam's momentum included (pegrad/mom_*: the "
+                                                          "step split exactly into its energy and task parts)"),
+    ("the same along g_R's average", "derived/mom_ref_ratio", "the momentum-included ratio along g_R's running "
+                                                              "average (--task-ref ema) instead of this minibatch's g_R"),
     ("dL_R, E step", "pegrad/step_dLR_energy", "first-order change of L_R by the applied energy step"),
     ("dL_R, task step", "pegrad/step_dLR_task", "first-order change of L_R by the applied task step"),
     ("dL_E, E step", "pegrad/step_dLE_energy", "first-order change of L_E by the applied energy step"),
@@ -74,8 +79,9 @@ ROWS = (
 
 def series(run: plot.Run, tag: str) -> tuple[np.ndarray, np.ndarray] | None:
     """(steps, values) of ``tag`` in ``run``, or of the derived ratio; None when not logged."""
-    if tag == "derived/dLR_ratio":
-        e, t = run.scalars.get("pegrad/step_dLR_energy"), run.scalars.get("pegrad/step_dLR_task")
+    ratios = {"derived/dLR_ratio": "step_dLR", "derived/mom_ratio": "mom_dLR", "derived/mom_ref_ratio": "mom_dLRref"}
+    if tag in ratios:
+        e, t = run.scalars.get(f"pegrad/{ratios[tag]}_energy"), run.scalars.get(f"pegrad/{ratios[tag]}_task")
         if e is None or t is None or not len(e[0]) or not len(t[0]):
             return None
         steps, ie, it = np.intersect1d(e[0], t[0], return_indices=True)

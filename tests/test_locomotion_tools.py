@@ -178,6 +178,7 @@ def test_phase_diagnostics_on_crafted_runs(tmp_path):
         **ev([10.0, 20.0, 30.0]),
         "pegrad/rescale_frac": [(50, 1.0), (100, 0.5), (150, 0.25), (250, 0.0), (300, float("nan"))],
         "pegrad/step_dLR_energy": [(50, 0.5), (150, -0.25)], "pegrad/step_dLR_task": [(50, -2.0), (150, -1.0)],
+        "pegrad/mom_dLR_energy": [(50, 1.0), (150, 0.5)], "pegrad/mom_dLR_task": [(50, -4.0), (150, -1.0)],
         "losses/alpha": [(50, 0.5), (150, 0.25), (250, 0.125)]})
     write_events(root / "cheetah-run" / "pegrad" / "seed2", {
         **ev([0.0, 40.0, 50.0]), "pegrad/rescale_frac": [(50, 0.0), (150, 0.75)], "losses/alpha": [(50, 0.25)]})
@@ -196,6 +197,9 @@ def test_phase_diagnostics_on_crafted_runs(tmp_path):
     assert rows[("α", "Base")] == ["–", "1"]
     # the ratio per point: 0.5 / 2 = 0.25 and -0.25 / 1 = -0.25; seed 2 logs no step_* rows
     assert rows[("dL_R ratio, E/task", "PEGrad")] == ["0.25 (n=1 of 2)", "-0.25 (n=1 of 2)"]
+    # with the momentum: 1 / 4 and 0.5 / 1; no run logs mom_dLRref_*, so that row is empty
+    assert rows[("dL_R ratio, E/task, momentum", "PEGrad")] == ["0.25 (n=1 of 2)", "0.5 (n=1 of 2)"]
+    assert rows.get(("the same along g_R's average", "PEGrad"), ["–", "–"]) == ["–", "–"]
     # the evaluation at 100 is in the first phase: returns (10 + 0)/2; then (20+30)/2 and (40+50)/2
     assert rows[("return", "PEGrad")] == ["5 [0, 10]", "35 [25, 45]"]
     assert rows[("return", "Base")] == ["5", "37.5"]
