@@ -112,7 +112,7 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     task_ref: Literal["minibatch", "ema"] = "minibatch"
     """pegrad: what g_E is projected against: this minibatch's g_R (the paper) or `ema`, g_R averaged over the actor steps with Adam's beta1 (bias-corrected), a less noisy task direction (sac_pegrad.py's default); the cap stays this minibatch's ||g_R||"""
     projection: Literal["gradient", "step"] = "gradient"
-    """pegrad: where Algorithm 1 projects: on the gradients handed to Adam (gradient, the paper's) or on the steps Adam takes (step: Adam steps on g_R alone, as the lambda-0 control does, and the energy step, Adam's first moment of g_E over that step's scale, is projected orthogonal to the task direction and capped at the task step's norm, so the applied energy step leaves the task loss unchanged to first order, momentum included; under plain SGD the two are the same)"""
+    """pegrad: where Algorithm 1 projects: on the gradients handed to Adam (gradient, the paper's) or on the steps Adam takes (step: Adam steps on g_R alone, as the lambda-0 control does, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm, so the applied energy step leaves the task loss unchanged to first order, momentum included; under plain SGD the two are the same)"""
     energy_value_coef: float = 1e-3
     """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
@@ -562,6 +562,7 @@ class Learner:
         self.gr_ema = torch.zeros(int(offsets[-1]), device=device)  # g_R's running average (--task-ref ema; step diagnostics)
         self.gr_ema_n = 0  # and its count (bias correction)
         self.m_energy = torch.zeros(int(offsets[-1]), device=device)  # the energy parts' share of Adam's first moment
+        self.v_energy = torch.zeros(int(offsets[-1]), device=device)  # --projection step: g_E's own second moment
 
     lr = property(lambda self: self.actor_opt.param_groups[0]["lr"])
 
@@ -571,7 +572,7 @@ class Learner:
 
     def state_dict(self) -> dict:
         return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n,
-                "m_energy": self.m_energy.clone()}
+                "m_energy": self.m_energy.clone(), "v_energy": self.v_energy.clone()}
 
     def load_state_dict(self, d: dict) -> None:
         for k in self.PARTS:
@@ -581,6 +582,8 @@ class Learner:
             self.gr_ema_n = int(d["gr_ema_n"])
         if "m_energy" in d:  # older checkpoints: the energy share of the momentum restarts at 0 (diagnostics only)
             self.m_energy.copy_(d["m_energy"])
+        if "v_energy" in d:
+            self.v_energy.copy_(d["v_energy"])
 
     def task_ref(self, g_r: torch.Tensor) -> torch.Tensor:
         """``--task-ref ema``: fold g_R into its running average (Adam's beta1; a non-finite g_R, whose
@@ -627,20 +630,24 @@ class Learner:
                     max_norm: float) -> dict:
         """``--projection step``, after Adam's step on g_R alone (``delta_task``): Algorithm 1 on the steps.
 
-        The energy step is Adam's: ``m_energy``, the beta1 average of the clipped g_E, over the
-        denominator ``sqrt(v_hat) + eps`` of the task step just taken (its per-coordinate scale).
-        It is projected orthogonal to ``ref`` (g_R or its running average, ``--task-ref``), rescaled
-        to at most ``||delta_task||`` and added to the parameters: ``ref . delta_energy = 0``, so it
-        leaves the task loss unchanged to first order. A non-finite g_E adds no energy step (and
-        leaves ``m_energy`` as it was). Returns the step diagnostics of :meth:`step_parts`.
+        The energy step is an Adam step of the clipped g_E with its own moments (``m_energy``,
+        ``v_energy``), so each coordinate moves by at most about lr, as in any Adam step. It is
+        projected orthogonal to ``ref`` (g_R or its running average, ``--task-ref``), rescaled to at
+        most ``||delta_task||`` and added to the parameters: ``ref . delta_energy = 0``, so it leaves
+        the task loss unchanged to first order. A non-finite g_E adds no energy step (and leaves the
+        moments as they were). Returns the step diagnostics of :meth:`step_parts`. (Dividing g_E's
+        average by the task step's denominator instead, as a first version did, concentrates the
+        energy step on the coordinates g_R leaves still.)
         """
         if not torch.isfinite(g_e).all():
             return {}
         g = self.actor_opt.param_groups[0]
         (b1, beta2), eps, lr = g["betas"], g["eps"], g["lr"]
-        self.m_energy.mul_(b1).add_(g_e * (max_norm / (g_e.norm() + 1e-6)).clamp(max=1.0), alpha=1 - b1)
-        _, v, t = adam_moments(self.actor_opt, self.actor_params)
-        den = (v.double() / (1 - beta2 ** t)).sqrt() + eps
+        g_e = g_e * (max_norm / (g_e.norm() + 1e-6)).clamp(max=1.0)
+        self.m_energy.mul_(b1).add_(g_e, alpha=1 - b1)
+        self.v_energy.mul_(beta2).addcmul_(g_e, g_e, value=1 - beta2)
+        t = adam_moments(self.actor_opt, self.actor_params)[2]
+        den = (self.v_energy.double() / (1 - beta2 ** t)).sqrt() + eps
         d_e = -lr * (self.m_energy.double() / (1 - b1 ** t)) / den
         r, d_t = ref.double(), delta_task.double()
         d_e -= (r @ d_e) / (r @ r).clamp_min(1e-300) * r

@@ -131,7 +131,7 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     energy_warmup: int = 0
     """ramp the projected energy step in linearly over this many actor updates (0: full size from the first)"""
     projection: Literal["plain", "adam", "step"] = "plain"
-    """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and Adam's step of g_E is projected orthogonal to the task direction and capped at the task step's norm)"""
+    """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm)"""
     task_ref: Literal["minibatch", "ema"] = "ema"
     """what g_E is projected against and capped by: `minibatch` g_R (the paper) or `ema`, g_R averaged
     over updates with Adam's beta1 (bias-corrected), a less noisy task direction (docs/cpu_fidelity.md)"""
@@ -456,6 +456,7 @@ class Learner:
         self.gr_ema = torch.zeros(sum(p.numel() for p in self.actor_params), device=device)
         self.gr_ema_n = torch.zeros((), device=device)  # its count, for the bias correction
         self.m_energy = torch.zeros_like(self.gr_ema)  # the energy parts' share of Adam's first moment (pegrad/mom_*)
+        self.v_energy = torch.zeros_like(self.gr_ema)  # --projection step: g_E's own second moment
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             adam_init(o)  # Adam's state made up front: the updates change it in place
@@ -470,7 +471,8 @@ class Learner:
 
     def state_dict(self) -> dict:
         return {**{k: getattr(self, k).state_dict() for k in self.PARTS}, "log_alpha": self.log_alpha.detach().clone(),
-                "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n.clone(), "m_energy": self.m_energy.clone()}
+                "gr_ema": self.gr_ema.clone(), "gr_ema_n": self.gr_ema_n.clone(), "m_energy": self.m_energy.clone(),
+                "v_energy": self.v_energy.clone()}
 
     def load_state_dict(self, c: dict) -> None:
         for k in self.PARTS:
@@ -481,6 +483,8 @@ class Learner:
             self.gr_ema_n.copy_(c["gr_ema_n"])
         if "m_energy" in c:  # older checkpoints: restarts at 0 (a diagnostic; ~20 actor updates to forget)
             self.m_energy.copy_(c["m_energy"])
+        if "v_energy" in c:
+            self.v_energy.copy_(c["v_energy"])
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             adam_init(o)
@@ -530,13 +534,16 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     """``--projection step``: Algorithm 1 on the steps Adam takes, not on the gradients it is handed.
 
     Adam steps on g_R alone (its second moment from g_R, as ``--second-moment task``): ``delta_task``.
-    The energy step is Adam's too: ``m_energy``, the beta1 average of g_E, over the same
-    denominator ``sqrt(v_hat) + eps``. It is projected orthogonal to the task direction (``ref``,
-    ``--task-ref ema``, else g_R) and rescaled to at most ``||delta_task||``, so it leaves L_R
-    unchanged to first order, momentum and per-coordinate scaling included (which the plain
-    projection's energy part does not: ``pegrad/mom_*``). Returns ``(delta_energy, stats)``; the
-    caller takes Adam's step on g_R and adds ``delta_energy`` where ``ok``. Under plain SGD this is
-    Algorithm 1. Branch-free, as the rest of the update.
+    The energy step is an Adam step of g_E with its own moments (``m_energy``, ``v_energy``: g_E's
+    beta1 and beta2 averages), so each coordinate moves by at most about lr, as in any Adam step.
+    It is projected orthogonal to the task direction (``ref``, ``--task-ref ema``, else g_R) and
+    rescaled to at most ``||delta_task||``, so it leaves L_R unchanged to first order, momentum and
+    per-coordinate scaling included (which the plain projection's energy part does not:
+    ``pegrad/mom_*``). Returns ``(delta_energy, stats)``; the caller takes Adam's step on g_R and
+    adds ``delta_energy`` where ``ok``. Under plain SGD this is Algorithm 1. Branch-free, as the
+    rest of the update. (Dividing g_E's average by the task's denominator instead, as a first
+    version did, concentrates the energy step on the coordinates g_R leaves still and diverged on
+    quadruped-walk.)
     """
     opt = agent.actor_optimizer
     g = opt.param_groups[0]
@@ -547,7 +554,9 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     d_t = -lr * (b1 * m + (1 - b1) * g_r).double() / (1 - b1 ** t) / den
     ok_e = ok & torch.isfinite(g_e).all()
     agent.m_energy.copy_(torch.where(ok_e, b1 * agent.m_energy + (1 - b1) * g_e, agent.m_energy))
-    d_e = -lr * agent.m_energy.double() / (1 - b1 ** t) / den
+    agent.v_energy.copy_(torch.where(ok_e, b2 * agent.v_energy + (1 - b2) * g_e * g_e, agent.v_energy))
+    den_e = (agent.v_energy.double() / (1 - b2 ** t)).sqrt() + eps
+    d_e = -lr * agent.m_energy.double() / (1 - b1 ** t) / den_e
     r = (g_r if ref is None else ref).double()
     d_e = d_e - (r @ d_e) / (r @ r).clamp_min(1e-300) * r
     n_t, n_e = torch.linalg.vector_norm(d_t), torch.linalg.vector_norm(d_e)

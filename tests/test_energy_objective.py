@@ -408,10 +408,10 @@ def test_energy_twin_mean_is_autograd_of_its_loss():
 
 @pytest.mark.parametrize("task_ref", ["minibatch", "ema"])
 def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(monkeypatch, task_ref):
-    """--projection step: the actor moves by Adam's step on g_R alone (what adam_step predicts, v from
-    g_R) plus Adam's step of g_E's running average, orthogonal to the task direction (g_R, or its
-    running average with --task-ref ema) and no longer than the task step; the logged mom_dLR_energy
-    is g_R . that energy step (0 for minibatch)."""
+    """--projection step: the actor moves by Adam's step on g_R alone (its moments saw g_R alone) plus
+    an Adam step of g_E with g_E's own moments, projected orthogonal to the task direction (g_R, or
+    its running average with --task-ref ema) and no longer than the task step; the logged
+    mom_dLR_energy is g_R . that energy step (0 for minibatch)."""
     from tests.test_sac_compile import built
 
     seen = []
@@ -425,14 +425,18 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
     args, L, rb, stats = built(sac_pegrad, "mlp", False, projection="step", task_ref=task_ref)
     flat = lambda: torch.cat([p.detach().reshape(-1) for p in L.actor_params]).double()  # noqa: E731
     m_e, fired = torch.zeros(L.m_energy.numel(), dtype=torch.float64), []
-    m_r = torch.zeros_like(m_e)
+    m_r, v_e = torch.zeros_like(m_e), torch.zeros_like(m_e)
     for k in range(5):
         batch = rb.sample(args.batch_size)
+        if k == 3:  # a large task second moment shrinks the task step below the energy step's: the cap must fire
+            for p in L.actor_params:
+                L.actor_optimizer.state[p]["exp_avg_sq"].mul_(1e6)
         before = flat()
         out = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
         g_r, g_e, ref = seen[-1]
         # Adam's task step, from its moments after the step (they saw g_R alone)
         m_e = 0.9 * m_e + 0.1 * g_e.double()
+        v_e = 0.999 * v_e + 0.001 * g_e.double() ** 2
         st = L.actor_optimizer.state[L.actor_params[0]]
         t = float(st["step"])
         v = torch.cat([L.actor_optimizer.state[p]["exp_avg_sq"].reshape(-1) for p in L.actor_params]).double()
@@ -443,12 +447,16 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
         d_t = -3e-4 * m / (1 - 0.9 ** t) / den
         d_e = flat() - before - d_t
         r = (g_r if ref is None else ref).double()
-        assert abs(float(r @ d_e)) < 1e-5 * float(r.norm() * d_e.norm())
+        assert abs(float(r @ d_e)) < 1e-3 * float(r.norm() * d_e.norm())  # d_e: a float32 difference of parameters
         assert float(d_e.norm()) <= float(d_t.norm()) * (1 + 1e-4) and float(d_e.norm()) > 0.05 * float(d_t.norm())
-        raw = -3e-4 * m_e / (1 - 0.9 ** t) / den  # the energy step before the projection: its direction's source
+        if not out["pegrad/rescale_frac"]:  # uncapped: the projected Adam step of g_E itself
+            raw_n = -3e-4 * m_e / (1 - 0.9 ** t) / ((v_e / (1 - 0.999 ** t)).sqrt() + 1e-8)
+            r_ = (g_r if ref is None else ref).double()
+            torch.testing.assert_close(d_e, raw_n - (r_ @ raw_n) / (r_ @ r_) * r_, rtol=1e-3, atol=1e-7)
+        raw = -3e-4 * m_e / (1 - 0.9 ** t) / ((v_e / (1 - 0.999 ** t)).sqrt() + 1e-8)  # g_E's own Adam step
         assert float(torch.nn.functional.cosine_similarity(raw - (r @ raw) / (r @ r) * r, d_e, dim=0)) > 0.999
         tol = 1e-4 * float(g_r.norm() * d_e.norm())  # d_e is a float32 difference of parameters
         assert float(out["pegrad/mom_dLR_energy"]) == pytest.approx(float(g_r.double() @ d_e), rel=1e-3, abs=tol)
         fired.append(float(out["pegrad/rescale_frac"]))
         assert "pegrad/norm_ge_perp" not in out
-    assert max(fired) == 1.0
+    assert min(fired) == 0.0 and max(fired) == 1.0  # both branches of the cap

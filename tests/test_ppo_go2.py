@@ -523,6 +523,7 @@ def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypa
     L = P.Learner(args, 48, 12, load_demos(None), 2, "cpu")
     g, B, rescaled = torch.Generator().manual_seed(1), 64, []
     flat = lambda m: torch.cat([p.detach().reshape(-1) for p in m.actor_params]).double()  # noqa: E731
+    m_e = v_e = torch.zeros(L.m_energy.numel(), dtype=torch.float64)
     for it in range(4):
         with torch.no_grad():
             obs = torch.randn(B, 48, generator=g)
@@ -542,6 +543,12 @@ def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypa
         assert float(d_e.norm()) <= float(d_t.norm()) * (1 + 1e-5) and float(d_e.norm()) > 0.05 * float(d_t.norm())
         assert float(out["step/dLR_energy"]) == pytest.approx(float(g_r.double() @ d_e), rel=1e-3, abs=1e-9)
         rescaled.append(float(out["step/rescale_frac"]))
+        ge = g_e.double() * min(1.0, 0.05 / (float(g_e.norm()) + 1e-6))  # the clipped g_E, Adam-stepped with its own moments
+        m_e, v_e = 0.9 * m_e + 0.1 * ge, 0.999 * v_e + 0.001 * ge * ge
+        t = it + 1
+        raw = -L.lr * m_e / (1 - 0.9 ** t) / ((v_e / (1 - 0.999 ** t)).sqrt() + 1e-5)
+        proj = raw - (ref @ raw) / (ref @ ref) * ref
+        assert float(torch.nn.functional.cosine_similarity(proj, d_e, dim=0)) > 0.999
         assert "pegrad/rescale_frac" not in out and "pegrad/cos_gr_ge" in out
     assert max(rescaled) == 1.0  # the cap was exercised
 
