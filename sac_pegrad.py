@@ -542,8 +542,8 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     ``pegrad/mom_*``). Returns ``(delta_energy, stats)``; the caller takes Adam's step on g_R and
     adds ``delta_energy`` where ``ok``. Under plain SGD this is Algorithm 1. Branch-free, as the
     rest of the update. (Dividing g_E's average by the task's denominator instead, as a first
-    version did, concentrates the energy step on the coordinates g_R leaves still and diverged on
-    quadruped-walk.)
+    version did, concentrates the energy step on the coordinates g_R leaves still.) Both versions
+    diverge on quadruped-walk (docs/cpu_fidelity.md, open questions): an experiment, not a default.
     """
     opt = agent.actor_optimizer
     g = opt.param_groups[0]
