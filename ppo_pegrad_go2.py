@@ -48,7 +48,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import run_harness
-from sac_optim import adam_moments
+from sac_optim import adam_moments, momentum_split
 from envs.energy import ENERGY_MODES
 from envs.go2_protocols import ProtocolConfig, ProtocolFlags, format_protocols, run_protocols
 
@@ -585,46 +585,38 @@ class Learner:
         if "v_energy" in d:
             self.v_energy.copy_(d["v_energy"])
 
+    def gr_avg(self) -> torch.Tensor:
+        """g_R's bias-corrected running average m / (1 - beta1^n)."""
+        b1 = self.actor_opt.param_groups[0]["betas"][0]
+        return self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)
+
     def task_ref(self, g_r: torch.Tensor) -> torch.Tensor:
         """``--task-ref ema``: fold g_R into its running average (Adam's beta1; a non-finite g_R, whose
-        step is skipped, is left out) and return the bias-corrected average m / (1 - beta1^n)."""
+        step is skipped, is left out) and return :meth:`gr_avg`."""
         b1 = self.actor_opt.param_groups[0]["betas"][0]
         if bool(torch.isfinite(g_r).all()):
             self.gr_ema.mul_(b1).add_(g_r, alpha=1 - b1)
             self.gr_ema_n += 1
-        return self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)
+        return self.gr_avg()
 
-    def step_parts(self, g_top: torch.Tensor, clipped_energy: Optional[torch.Tensor], stepped: bool) -> dict:
-        """Right after the actor's Adam step: the step split exactly into its task and energy parts.
-
-        Adam's step is ``-lr m_hat / (sqrt(v_hat) + eps)`` and its first moment ``m`` is linear in
-        the gradients handed to it, so ``m = m_task + m_energy`` with ``m_energy`` the same average
-        of the (clipped) energy parts ``c (update - g_R)`` alone: ``delta_energy = -lr m_energy_hat
-        / (sqrt(v_hat) + eps)`` is the energy part of the parameter change, momentum included (what
-        earlier energy steps still move), and ``delta_task = delta - delta_energy``. Logged: their
-        first-order changes of the task loss, ``g . delta`` with this minibatch's ``g_top`` (``dLR_*``)
-        and with g_R's running average (``dLRavg_*``, a less noisy task direction), and the energy
-        part's share of the step's norm. ``clipped_energy``: None for the methods without an energy
-        part (then ``dLR_task`` is the whole step's; the lambda-0 control reads like PEGrad's task part).
+    def step_parts(self, g_top: torch.Tensor, applied: torch.Tensor, clipped_energy: Optional[torch.Tensor]):
+        """Before the actor's Adam step on ``applied`` (the clipped update): that step split exactly into
+        its task and energy parts, momentum included (``sac_optim.momentum_split``: Adam's first moment
+        is linear in what it is handed, so the energy parts' own beta1 average, ``m_energy``, gives
+        the energy part of the step). Returns ``(stats, m_energy_next)``; the caller stores
+        ``m_energy_next`` and logs the stats only if the step is taken. Stats: each part's
+        first-order change of the task loss along this minibatch's ``g_top`` (``dLR_*``) and along
+        g_R's running average (``dLRavg_*``), and the energy part's share of the step's norm.
+        ``clipped_energy`` None (the methods without an energy part): ``dLR_task`` is the whole step's,
+        so the lambda-0 control reads like PEGrad's task part.
         """
         b1 = self.actor_opt.param_groups[0]["betas"][0]
-        if stepped and clipped_energy is not None:
-            self.m_energy.mul_(b1).add_(clipped_energy, alpha=1 - b1)
-        if not stepped or not torch.isfinite(g_top).all():
-            return {}
-        g = self.actor_opt.param_groups[0]
-        beta2, eps, lr = g["betas"][1], g["eps"], g["lr"]
-        m, v, t = adam_moments(self.actor_opt, self.actor_params)
-        den = (v.double() / (1 - beta2 ** t)).sqrt() + eps
-        step = lambda mom: -lr * (mom.double() / (1 - b1 ** t)) / den  # noqa: E731
-        delta, d_e = step(m), step(self.m_energy)
-        d_t, gt = delta - d_e, g_top.double()
-        avg = (self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)).double()
-        out = {"dLR_task": gt @ d_t, "dLRavg_task": avg @ d_t}
+        m_next = self.m_energy if clipped_energy is None else b1 * self.m_energy + (1 - b1) * clipped_energy
+        st = momentum_split(self.actor_opt, self.actor_params, g_top, applied, m_next, ref=self.gr_avg())
+        names = {"mom_dLR_task": "dLR_task", "mom_dLRref_task": "dLRavg_task"}
         if clipped_energy is not None:
-            out.update(dLR_energy=gt @ d_e, dLRavg_energy=avg @ d_e,
-                       energy_share=d_e.norm() / delta.norm().clamp_min(1e-30))
-        return {f"step/{k}": x.float() for k, x in out.items()}
+            names.update(mom_dLR_energy="dLR_energy", mom_dLRref_energy="dLRavg_energy", mom_energy_share="energy_share")
+        return {f"step/{v}": st[k] for k, v in names.items()}, m_next
 
     def energy_step(self, g_e: torch.Tensor, g_top: torch.Tensor, ref: torch.Tensor, delta_task: torch.Tensor,
                     max_norm: float) -> dict:
@@ -656,7 +648,7 @@ class Learner:
         with torch.no_grad():
             for p, x in zip(self.actor_params, d_e.to(delta_task.dtype).split([p.numel() for p in self.actor_params])):
                 p.add_(x.view_as(p))
-        gt, avg = g_top.double(), (self.gr_ema / max(1 - b1 ** self.gr_ema_n, 1 - b1)).double()
+        gt, avg = g_top.double(), self.gr_avg().double()
         out = {"dLR_task": gt @ d_t, "dLRavg_task": avg @ d_t, "dLR_energy": gt @ d_e,
                "dLRavg_energy": avg @ d_e, "energy_share": d_e.norm() / (d_t + d_e).norm().clamp_min(1e-30),
                "rescale_frac": (n_e > n_t).double()}
@@ -799,16 +791,20 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
         energy_part = None
     norm = nn.utils.clip_grad_norm_(L.actor_params, args.max_grad_norm)
     clip = (args.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)  # the factor clip_grad_norm_ applied
-    before = torch.cat([p.detach().reshape(-1) for p in L.actor_params]) if args.projection == "step" else None
+    if args.projection == "step":  # the task step is read off the parameters, the energy step added after it
+        before = torch.cat([p.detach().reshape(-1) for p in L.actor_params])
+    else:
+        parts, m_next = L.step_parts(g_top, torch.cat([p.grad.reshape(-1) for p in L.actor_params]),
+                                     None if energy_part is None else clip * energy_part)
     stepped = run_harness.step_if_finite(L.actor_opt, L.actor_params)
     out["skipped_updates"] = float(not stepped)
     out["step/clip_scale"] = clip.detach()
-    if args.projection == "step":
-        if stepped:
-            delta_task = torch.cat([p.detach().reshape(-1) for p in L.actor_params]) - before
-            out.update(L.energy_step(flat[1], g_top, avg if args.task_ref == "ema" else g_top, delta_task, args.max_grad_norm))
-    else:
-        out.update(L.step_parts(g_top, None if energy_part is None else clip * energy_part, stepped))
+    if stepped and args.projection == "step":
+        delta_task = torch.cat([p.detach().reshape(-1) for p in L.actor_params]) - before
+        out.update(L.energy_step(flat[1], g_top, avg if args.task_ref == "ema" else g_top, delta_task, args.max_grad_norm))
+    elif stepped:
+        L.m_energy.copy_(m_next)
+        out.update(parts)
     return out
 
 

@@ -13,7 +13,7 @@ identical lines three times. What is here:
   the same step split exactly into task and energy parts with Adam's momentum (``pegrad/mom_*``);
 * :func:`adam_init`, :func:`adam_moments`, :func:`all_finite`, :func:`unflatten`, :func:`assign_flat_grad`.
 
-``ppo_pegrad_go2.py`` reads its torch Adam's state with :func:`adam_moments` too (its ``step/*`` diagnostics).
+``ppo_pegrad_go2.py`` uses :func:`momentum_split` and :func:`adam_moments` too, on its torch Adam (its ``step/*`` diagnostics).
 """
 
 from __future__ import annotations
