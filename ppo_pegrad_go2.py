@@ -113,6 +113,8 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """pegrad: what g_E is projected against: this minibatch's g_R (the paper) or `ema`, g_R averaged over the actor steps with Adam's beta1 (bias-corrected), a less noisy task direction (sac_pegrad.py's default); the cap stays this minibatch's ||g_R||"""
     projection: Literal["gradient", "step"] = "gradient"
     """pegrad: where Algorithm 1 projects: on the gradients handed to Adam (gradient, the paper's) or on the steps Adam takes (step: Adam steps on g_R alone, as the lambda-0 control does, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm, so the applied energy step leaves the task loss unchanged to first order, momentum included; under plain SGD the two are the same)"""
+    kl_source: Literal["step", "task"] = "step"
+    """what the adaptive-KL learning rate reads: the KL of the policy as stepped (step, the paper's and legged_gym's), or, with --method pegrad --projection step, the KL of the policy with this iteration's energy steps taken out (task: the task steps alone set the learning rate, so the energy step does not spend their KL budget; it stays capped at the task step's norm)"""
     energy_value_coef: float = 1e-3
     """the energy critic learns the value of energy x this (a fixed change of units keeping its targets O(1); not a loss weight: each objective's advantage is normalised, and the lambda method divides it out again); called --energy-scale before"""
     # ---- PPO (CleanRL flag names, legged_gym values) ----------------------------------------
@@ -488,6 +490,9 @@ def validate(args: Args) -> None:
         run_harness.fail(f"--task-ref {args.task_ref} needs --method pegrad, got --method {args.method}")
     if args.projection != "gradient" and args.method != "pegrad":
         run_harness.fail(f"--projection {args.projection} needs --method pegrad, got --method {args.method}")
+    if args.kl_source == "task" and (args.method != "pegrad" or args.projection != "step"):
+        run_harness.fail(f"--kl-source task needs --method pegrad --projection step (a separate energy step to take out), "
+                         f"got --method {args.method} --projection {args.projection}")
     if args.energy_grad != "all" and args.method not in ("pegrad", "pegrad-chain"):
         run_harness.fail(f"--energy-grad {args.energy_grad} needs --method pegrad or pegrad-chain (a separate energy gradient), "
                          f"got --method {args.method}")
@@ -563,6 +568,7 @@ class Learner:
         self.gr_ema_n = 0  # and its count (bias correction)
         self.m_energy = torch.zeros(int(offsets[-1]), device=device)  # the energy parts' share of Adam's first moment
         self.v_energy = torch.zeros(int(offsets[-1]), device=device)  # --projection step: g_E's own second moment
+        self.energy_disp = torch.zeros(int(offsets[-1]), device=device)  # --projection step: this iteration's energy steps, summed
 
     lr = property(lambda self: self.actor_opt.param_groups[0]["lr"])
 
@@ -646,13 +652,32 @@ class Learner:
         n_t, n_e = d_t.norm(), d_e.norm()
         d_e *= (n_t / n_e.clamp_min(1e-300)).clamp(max=1.0)
         with torch.no_grad():
-            for p, x in zip(self.actor_params, d_e.to(delta_task.dtype).split([p.numel() for p in self.actor_params])):
+            step = d_e.to(delta_task.dtype)
+            for p, x in zip(self.actor_params, step.split([p.numel() for p in self.actor_params])):
                 p.add_(x.view_as(p))
+            self.energy_disp.add_(step)
         gt, avg = g_top.double(), self.gr_avg().double()
         out = {"dLR_task": gt @ d_t, "dLRavg_task": avg @ d_t, "dLR_energy": gt @ d_e,
                "dLRavg_energy": avg @ d_e, "energy_share": d_e.norm() / (d_t + d_e).norm().clamp_min(1e-30),
                "rescale_frac": (n_e > n_t).double()}
         return {f"step/{k}": x.float() for k, x in out.items()}
+
+
+    @torch.no_grad()
+    def task_kl(self, obs: torch.Tensor, act: torch.Tensor, old_logp: torch.Tensor) -> torch.Tensor:
+        """``--kl-source task``: the approximate KL from the rollout's policy to this one with this
+        iteration's energy steps (``energy_disp``) taken out, i.e. to where the task steps alone
+        have moved it. The parameters are swapped for ``p - d`` and the very same tensors put back,
+        so nothing is rounded."""
+        kept = [p.data for p in self.actor_params]
+        try:
+            for p, d in zip(self.actor_params, self.energy_disp.split([p.numel() for p in self.actor_params])):
+                p.data = p.data - d.view_as(p)
+            logratio = self.actor.dist(obs).log_prob(act).sum(-1) - old_logp
+        finally:
+            for p, x in zip(self.actor_params, kept):
+                p.data = x
+        return ((logratio.exp() - 1) - logratio).mean()
 
 
 class Rollout:
@@ -744,6 +769,8 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
     ratio = logratio.exp()
     with torch.no_grad():
         out = {"approx_kl": ((ratio - 1) - logratio).mean(), "clipfrac": ((ratio - 1.0).abs() > args.clip_coef).float().mean()}
+    if args.kl_source == "task":
+        out["approx_kl_task"] = L.task_kl(mb["obs"], mb["act"], mb["logp"])
     adv, signs = mb["adv"], torch.tensor([-1.0 if o == "energy" else 1.0 for o in objs], device=ratio.device)
     if args.method == "lambda":
         adv, signs = scalarised_advantage(adv, args.lam, reward_dt, args.energy_value_coef).unsqueeze(-1), signs[:1]
@@ -963,6 +990,7 @@ def main(args: Args | run_harness.Cli) -> str:
              "adv": adv.reshape(batch_size, -1), "ret": ret.reshape(batch_size, -1), "val": buf.val.reshape(batch_size, -1)}
         amp_s, amp_s2 = buf.amp_s.reshape(-1, amp_dim), buf.amp_s2.reshape(-1, amp_dim)
         update_logs = {}
+        L.energy_disp.zero_()  # the rollout's policy is where this iteration's steps start
         for epoch in range(args.update_epochs):
             perm = torch.as_tensor(shuffle_rng.permutation(batch_size), device=device)
             for start in range(0, batch_size, minibatch_size):
@@ -974,7 +1002,7 @@ def main(args: Args | run_harness.Cli) -> str:
                 s["totals"]["skipped_updates"] += sum(int(o.pop("skipped_updates")) for o in (a_out, c_out, d_out))
                 for k, v in {**a_out, **c_out, **d_out}.items():
                     update_logs.setdefault(k, []).append(v)
-                adapt_lr(L, args, a_out["approx_kl"].item())
+                adapt_lr(L, args, a_out["approx_kl_task" if args.kl_source == "task" else "approx_kl"].item())
             if args.target_kl is not None and a_out["approx_kl"].item() > args.target_kl:
                 break
         s["totals"]["physics_resets"] += episodes["physics_resets"]

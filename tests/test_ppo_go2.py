@@ -553,6 +553,62 @@ def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypa
     assert max(rescaled) == 1.0  # the cap was exercised
 
 
+def test_kl_source_task_is_the_kl_with_this_iterations_energy_steps_taken_out(monkeypatch, tmp_path):
+    """--kl-source task: each minibatch's approx_kl_task is the KL from the rollout's policy to the actor
+    with every energy step of this iteration subtracted (recorded here around Learner.energy_step);
+    at the iteration's first minibatch it is approx_kl; the parameters come back bit-identical."""
+    import copy
+    from envs.go2 import load_demos
+    torch.manual_seed(0)
+    objs = P.OBJECTIVES["pegrad"]
+    args = P.Args(method="pegrad", projection="step", task_ref="ema", kl_source="task", actor_hidden=(16,),
+                  critic_hidden=(16,), disc_hidden=(16,), max_grad_norm=0.05)
+    L = P.Learner(args, 48, 12, load_demos(None), 2, "cpu")
+    flat = lambda: torch.cat([p.detach().reshape(-1) for p in L.actor_params]).clone()  # noqa: E731
+    steps, real = [], L.energy_step
+
+    def spy(*a, **k):
+        before = flat()
+        out = real(*a, **k)
+        steps.append(flat() - before)
+        return out
+    monkeypatch.setattr(L, "energy_step", spy)
+    g, B = torch.Generator().manual_seed(1), 64
+    with torch.no_grad():
+        obs = torch.randn(B, 48, generator=g)
+        d = L.actor.dist(obs)
+        act = d.sample()
+        logp = d.log_prob(act).sum(-1)
+    L.energy_disp.zero_()
+    for i in range(4):  # one iteration: four minibatch steps from the same rollout policy
+        mb = {"obs": obs, "act": act, "logp": logp, "adv": torch.randn(B, 2, generator=g)}
+        theta = flat()
+        out = P.update_actor(L, args, mb, objs, 0.02)
+        if i == 0:
+            assert float(out["approx_kl_task"]) == float(out["approx_kl"])
+        else:
+            twin = copy.deepcopy(L.actor)  # the actor as it was before this step, less the energy steps so far
+            with torch.no_grad():
+                off = 0
+                for p, t in zip(twin.parameters(), theta.split([p.numel() for p in L.actor_params])):
+                    p.copy_(t.view_as(p) - sum(steps[:i])[off:off + p.numel()].view_as(p))
+                    off += p.numel()
+                lr_ = twin.dist(obs).log_prob(act).sum(-1) - logp
+                kl = ((lr_.exp() - 1) - lr_).mean()
+            assert float(out["approx_kl_task"]) == pytest.approx(float(kl), rel=1e-4, abs=1e-9)
+            assert float(out["approx_kl_task"]) != pytest.approx(float(out["approx_kl"]), rel=1e-3)
+        assert torch.allclose(L.energy_disp, sum(steps), rtol=1e-4, atol=1e-6)  # summed over the iteration (steps ~1e-3)
+    assert len(steps) == 4 and all(float(s.norm()) > 0 for s in steps)
+    # the learning-rate rule reads approx_kl_task
+    seen = []
+    monkeypatch.setattr(P, "adapt_lr", lambda L_, a, kl: seen.append(kl))
+    monkeypatch.setattr(P, "update_actor", lambda *a, **k: {"approx_kl": torch.tensor(1.0), "approx_kl_task": torch.tensor(0.25),
+                                                             "skipped_updates": 0.0})
+    run(TINY + ["--method", "pegrad", "--projection", "step", "--kl-source", "task", "--total-timesteps", "64", "--run-dir", str(tmp_path / "r"),
+                "--eval-every", "0", "--checkpoint-every", "0"])
+    assert seen == [0.25] * 4
+
+
 # ------------------------------------------------------------------------------ CLI
 @pytest.mark.parametrize("argv, needle", [
     (["--method", "sgd"], "valid choices: pegrad, lambda, penalty, pegrad-chain"),
@@ -564,6 +620,7 @@ def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypa
     (["--method", "penalty", "--energy-grad", "mean"], "--energy-grad mean needs --method pegrad or pegrad-chain"),
     (["--method", "lambda", "--task-ref", "ema"], "--task-ref ema needs --method pegrad"),
     (["--method", "pegrad-chain", "--projection", "step"], "--projection step needs --method pegrad"),
+    (["--kl-source", "task"], "--kl-source task needs --method pegrad --projection step"),
 ])
 def test_bad_cli_in_process(argv, needle):
     with pytest.raises(SystemExit) as e:
