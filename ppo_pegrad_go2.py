@@ -113,6 +113,8 @@ class Args(ProtocolFlags, run_harness.RunArgs):  # + seed, cuda, track, run_dir,
     """pegrad: what g_E is projected against: this minibatch's g_R (the paper) or `ema`, g_R averaged over the actor steps with Adam's beta1 (bias-corrected), a less noisy task direction (sac_pegrad.py's default); the cap stays this minibatch's ||g_R||"""
     projection: Literal["gradient", "step"] = "gradient"
     """pegrad: where Algorithm 1 projects: on the gradients handed to Adam (gradient, the paper's) or on the steps Adam takes (step: Adam steps on g_R alone, as the lambda-0 control does, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm, so the applied energy step leaves the task loss unchanged to first order, momentum included; under plain SGD the two are the same)"""
+    step_basis: Literal["ref", "ref+task"] = "ref"
+    """--projection step: what the energy step is projected orthogonal to: ref (the task direction, --task-ref's g_R or its average) or ref+task (that and the task step itself: Adam's step is not along g_R, so an energy step orthogonal to g_R can still point against the task step and take back its displacement)"""
     kl_source: Literal["step", "task"] = "step"
     """what the adaptive-KL learning rate reads: the KL of the policy as stepped (step, the paper's and legged_gym's), or, with --method pegrad --projection step, the KL of the policy with this iteration's energy steps taken out (task: the task steps alone set the learning rate, so the energy step does not spend their KL budget; it stays capped at the task step's norm)"""
     energy_value_coef: float = 1e-3
@@ -490,6 +492,9 @@ def validate(args: Args) -> None:
         run_harness.fail(f"--task-ref {args.task_ref} needs --method pegrad, got --method {args.method}")
     if args.projection != "gradient" and args.method != "pegrad":
         run_harness.fail(f"--projection {args.projection} needs --method pegrad, got --method {args.method}")
+    if args.step_basis != "ref" and (args.method != "pegrad" or args.projection != "step"):
+        run_harness.fail(f"--step-basis {args.step_basis} needs --method pegrad --projection step, "
+                         f"got --method {args.method} --projection {args.projection}")
     if args.kl_source == "task" and (args.method != "pegrad" or args.projection != "step"):
         run_harness.fail(f"--kl-source task needs --method pegrad --projection step (a separate energy step to take out), "
                          f"got --method {args.method} --projection {args.projection}")
@@ -625,15 +630,18 @@ class Learner:
         return {f"step/{v}": st[k] for k, v in names.items()}, m_next
 
     def energy_step(self, g_e: torch.Tensor, g_top: torch.Tensor, ref: torch.Tensor, delta_task: torch.Tensor,
-                    max_norm: float) -> dict:
+                    max_norm: float, basis: str = "ref") -> dict:
         """``--projection step``, after Adam's step on g_R alone (``delta_task``): Algorithm 1 on the steps.
 
         The energy step is an Adam step of the clipped g_E with its own moments (``m_energy``,
         ``v_energy``), so each coordinate moves by at most about lr, as in any Adam step. It is
         projected orthogonal to ``ref`` (g_R or its running average, ``--task-ref``), rescaled to at
         most ``||delta_task||`` and added to the parameters: ``ref . delta_energy = 0``, so it leaves
-        the task loss unchanged to first order. A non-finite g_E adds no energy step (and leaves the
-        moments as they were). Returns the step diagnostics of :meth:`step_parts`. (Dividing g_E's
+        the task loss unchanged to first order. ``basis`` "ref+task" (``--step-basis``) projects it
+        orthogonal to ``delta_task`` as well (Gram-Schmidt on the two), so it takes back none of the
+        task step. A non-finite g_E adds no energy step (and leaves the moments as they were).
+        Returns the step diagnostics of :meth:`step_parts`, and ``cos_task_energy``, the cosine of the
+        task and energy steps. (Dividing g_E's
         average by the task step's denominator instead, as a first version did, concentrates the
         energy step on the coordinates g_R leaves still.)
         """
@@ -649,6 +657,9 @@ class Learner:
         d_e = -lr * (self.m_energy.double() / (1 - b1 ** t)) / den
         r, d_t = ref.double(), delta_task.double()
         d_e -= (r @ d_e) / (r @ r).clamp_min(1e-300) * r
+        if basis == "ref+task":  # and the task step's part orthogonal to ref
+            q = d_t - (r @ d_t) / (r @ r).clamp_min(1e-300) * r
+            d_e -= (q @ d_e) / (q @ q).clamp_min(1e-300) * q
         n_t, n_e = d_t.norm(), d_e.norm()
         d_e *= (n_t / n_e.clamp_min(1e-300)).clamp(max=1.0)
         with torch.no_grad():
@@ -659,7 +670,7 @@ class Learner:
         gt, avg = g_top.double(), self.gr_avg().double()
         out = {"dLR_task": gt @ d_t, "dLRavg_task": avg @ d_t, "dLR_energy": gt @ d_e,
                "dLRavg_energy": avg @ d_e, "energy_share": d_e.norm() / (d_t + d_e).norm().clamp_min(1e-30),
-               "rescale_frac": (n_e > n_t).double()}
+               "rescale_frac": (n_e > n_t).double(), "cos_task_energy": (d_t @ d_e) / (n_t * d_e.norm()).clamp_min(1e-300)}
         return {f"step/{k}": x.float() for k, x in out.items()}
 
 
@@ -828,7 +839,8 @@ def update_actor(L: Learner, args: Args, mb: dict, objs, reward_dt: float) -> di
     out["step/clip_scale"] = clip.detach()
     if stepped and args.projection == "step":
         delta_task = torch.cat([p.detach().reshape(-1) for p in L.actor_params]) - before
-        out.update(L.energy_step(flat[1], g_top, avg if args.task_ref == "ema" else g_top, delta_task, args.max_grad_norm))
+        out.update(L.energy_step(flat[1], g_top, avg if args.task_ref == "ema" else g_top, delta_task, args.max_grad_norm,
+                                 args.step_basis))
     elif stepped:
         L.m_energy.copy_(m_next)
         out.update(parts)

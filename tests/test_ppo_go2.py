@@ -502,11 +502,12 @@ def test_step_parts_split_the_applied_adam_step_exactly(monkeypatch, method):
     assert float(out["step/dLR_task"]) < 0  # the task part descends this minibatch's task loss
 
 
-@pytest.mark.parametrize("task_ref", ["minibatch", "ema"])
-def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypatch, task_ref):
+@pytest.mark.parametrize("task_ref, basis", [("minibatch", "ref"), ("ema", "ref"), ("ema", "ref+task")])
+def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypatch, task_ref, basis):
     """--projection step: the parameters move by Adam's step on the clipped g_R alone (what torch's Adam
     does with it) plus an energy step orthogonal to the task direction (g_R, or its running average)
-    and no longer than the task step; each update's logged dLR_energy is that step's g_R . delta."""
+    and no longer than the task step; each update's logged dLR_energy is that step's g_R . delta.
+    --step-basis ref+task: orthogonal to the task step too."""
     import copy
     from envs.go2 import load_demos
     seen = []
@@ -518,8 +519,8 @@ def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypa
     monkeypatch.setattr(P, "pegrad_project", spy)
     torch.manual_seed(0)
     objs = P.OBJECTIVES["pegrad"]
-    args = P.Args(method="pegrad", projection="step", task_ref=task_ref, actor_hidden=(16,), critic_hidden=(16,),
-                  disc_hidden=(16,), max_grad_norm=0.05)
+    args = P.Args(method="pegrad", projection="step", task_ref=task_ref, step_basis=basis, actor_hidden=(16,),
+                  critic_hidden=(16,), disc_hidden=(16,), max_grad_norm=0.05)
     L = P.Learner(args, 48, 12, load_demos(None), 2, "cpu")
     g, B, rescaled = torch.Generator().manual_seed(1), 64, []
     flat = lambda m: torch.cat([p.detach().reshape(-1) for p in m.actor_params]).double()  # noqa: E731
@@ -548,7 +549,13 @@ def test_projection_step_projects_adams_energy_step_after_the_task_step(monkeypa
         t = it + 1
         raw = -L.lr * m_e / (1 - 0.9 ** t) / ((v_e / (1 - 0.999 ** t)).sqrt() + 1e-5)
         proj = raw - (ref @ raw) / (ref @ ref) * ref
+        if basis == "ref+task":
+            q = d_t - (ref @ d_t) / (ref @ ref) * ref
+            proj = proj - (q @ proj) / (q @ q) * q
+            assert abs(float(d_t @ d_e)) < 1e-4 * float(d_t.norm() * d_e.norm())
         assert float(torch.nn.functional.cosine_similarity(proj, d_e, dim=0)) > 0.999
+        assert float(out["step/cos_task_energy"]) == pytest.approx(
+            float(torch.nn.functional.cosine_similarity(d_t, d_e, dim=0)), abs=2e-3)
         assert "pegrad/rescale_frac" not in out and "pegrad/cos_gr_ge" in out
     assert max(rescaled) == 1.0  # the cap was exercised
 
@@ -621,6 +628,7 @@ def test_kl_source_task_is_the_kl_with_this_iterations_energy_steps_taken_out(mo
     (["--method", "lambda", "--task-ref", "ema"], "--task-ref ema needs --method pegrad"),
     (["--method", "pegrad-chain", "--projection", "step"], "--projection step needs --method pegrad"),
     (["--kl-source", "task"], "--kl-source task needs --method pegrad --projection step"),
+    (["--step-basis", "ref+task"], "--step-basis ref+task needs --method pegrad --projection step"),
 ])
 def test_bad_cli_in_process(argv, needle):
     with pytest.raises(SystemExit) as e:
