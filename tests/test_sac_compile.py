@@ -245,6 +245,13 @@ def test_device_normaliser_and_buffer_match_the_numpy_ones():
     assert batch is held and held["obs"].shape == (1000, 4)
     assert set(batch["rew"].tolist()) == {3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0}  # only filled rows, all of them
     torch.testing.assert_close(batch["energy"], 2 * batch["rew"])
+    # the rows are data[floor(u * size)] for float64 uniforms u, drawn into preallocated tensors
+    torch.manual_seed(3)
+    want = rb.data[(torch.rand(1000, dtype=torch.float64) * rb.size_t).long().clamp(max=7)]
+    ptrs = (rb._batch.data_ptr(), rb._u.data_ptr(), rb._idx.data_ptr())
+    torch.manual_seed(3)
+    assert torch.equal(rb.sample(1000)["obs"], want[:, :4]) and torch.equal(rb._batch, want)
+    assert (rb._batch.data_ptr(), rb._u.data_ptr(), rb._idx.data_ptr()) == ptrs  # no new tensors
 
 
 def _sequential_evaluate(actor, stats, args, device, make_env, qf, energy_scale):
