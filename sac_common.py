@@ -292,10 +292,12 @@ class WarmGuards:
     guards), :meth:`wrap`'s wrappers turn guard evaluation off for the process with
     ``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``, and :func:`end_compiled` turns it
     back on when the run ends. The risk is the one the flag's name says: a step whose guards would
-    have failed would run its old graph silently (inductor's own size and stride asserts, which
-    stay on, would still stop a changed shape). ``tests/test_sac_compile.py`` runs each script's
-    loop with guards on and ``error_on_recompile`` (``WarmGuards.enabled = False``), showing that no
-    guard ever fails, and compares the compiled losses (guards off) with eager's.
+    have failed would run its old graph silently, and :func:`compile_steps` also leaves out
+    inductor's size and stride asserts, so a changed shape would not be stopped either. Nothing in
+    the loop changes one: every tensor a step reads is made before the loop and updated in place.
+    ``tests/test_sac_compile.py`` runs each script's loop with guards on and ``error_on_recompile``
+    (``WarmGuards.enabled = False``), showing that no guard ever fails, and compares the compiled
+    losses (guards off) with eager's.
     """
 
     enabled = True  # the tests' switch: False keeps every guard (to catch a recompile)
@@ -317,6 +319,22 @@ class WarmGuards:
             return out
 
         return step
+
+
+def compile_steps(steps, called: int):
+    """``--compile``: each step (a function of no arguments) compiled whole by inductor
+    (``fullgraph=True``, ``autograd.grad`` traced into the graph), under :class:`WarmGuards` for
+    the ``called`` steps the loop will call. Returns ``(warm, compiled steps)``.
+
+    Inductor's size and stride asserts are left out (``size_asserts=False``). The generated code
+    would otherwise check the shape and strides of every graph input and extern kernel output on
+    every call. Left out, one env step's compiled updates of ``sac_pegrad.py`` at --arch mlp
+    --hidden-dim 64 take 1.01-1.23x less time on one CPU thread (``docs/benchmarks.md``). The shapes
+    cannot change within a run (see :class:`WarmGuards`), and the compiled losses still equal
+    eager's (tested)."""
+    torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
+    warm = WarmGuards(called)
+    return warm, [warm.wrap(torch.compile(f, fullgraph=True, options={"size_asserts": False})) for f in steps]
 
 
 def end_compiled() -> None:

@@ -371,13 +371,10 @@ def main(args: Args | run_harness.Cli) -> None:
     critic_update = lambda: critic_step(True)  # noqa: E731  (every target_network_frequency steps)
     critic_update_only = lambda: critic_step(False)  # noqa: E731  (the steps between)
     actor_update = lambda: update_actor(agent, data, obs_stats)  # noqa: E731
-    if args.compile:  # each update one graph (losses, gradients, projection, Adam), and acting
-        torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
-        # dynamo checks each step's guards until every step has compiled once, then no more
-        warm = sac_common.WarmGuards(3 + (args.target_network_frequency > 1))
-        policy, critic_update, critic_update_only, actor_update = (
-            warm.wrap(torch.compile(f, fullgraph=True))
-            for f in (policy, critic_update, critic_update_only, actor_update))
+    if args.compile:  # each update one graph (losses, gradients, Adam), and acting
+        # dynamo checks each step's guards until every step the loop calls has compiled once, then no more
+        warm, (policy, critic_update, critic_update_only, actor_update) = sac_common.compile_steps(
+            (policy, critic_update, critic_update_only, actor_update), 3 + (args.target_network_frequency > 1))
     if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
         critic_update, critic_update_only, actor_update = (
             sac_common.CudaGraphStep(f) for f in (critic_update, critic_update_only, actor_update))

@@ -659,12 +659,9 @@ def main(args: Args | run_harness.Cli) -> None:
     actor_update = lambda: update_actor(agent, data, obs_stats, diagnose=False)  # noqa: E731
     actor_update_diag = lambda: update_actor(agent, data, obs_stats, diagnose=True)  # noqa: E731
     if args.compile:  # each update one graph (losses, gradients, projection, Adam), and acting
-        torch._dynamo.config.trace_autograd_ops = True  # autograd.grad inside the graph
-        # dynamo checks each step's guards until every step has compiled once, then no more
-        warm = sac_common.WarmGuards(3 + bool(args.diag_every) + (args.target_network_frequency > 1))
-        policy, critic_update, critic_update_only, actor_update, actor_update_diag = (
-            warm.wrap(torch.compile(f, fullgraph=True))
-            for f in (policy, critic_update, critic_update_only, actor_update, actor_update_diag))
+        # dynamo checks each step's guards until every step the loop calls has compiled once, then no more
+        warm, (policy, critic_update, critic_update_only, actor_update, actor_update_diag) = sac_common.compile_steps(
+            (policy, critic_update, critic_update_only, actor_update, actor_update_diag), 3 + bool(args.diag_every) + (args.target_network_frequency > 1))
     if args.cudagraphs:  # captured once, then replayed (the outputs are the graph's static tensors)
         critic_update, critic_update_only, actor_update, actor_update_diag = (
             sac_common.CudaGraphStep(f) for f in (critic_update, critic_update_only, actor_update, actor_update_diag))

@@ -80,8 +80,8 @@ def timeit(fn, iters: int) -> float:
 
 def script_updates(mod, args, L, rb, stats):
     """``critic()`` (sample a batch, then the critic update and the target networks' Polyak step)
-    and ``actor()`` (the actor update, no diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` (guards checked on the
-    first calls, then off: ``sac_common.WarmGuards``; the caller ends with ``sac_common.end_compiled()``)
+    and ``actor()`` (the actor update, no diagnostics), wrapped as the script's ``main`` wraps them for ``--compile`` (``sac_common.compile_steps``: guards checked on the
+    first calls, then off; the caller ends with ``sac_common.end_compiled()``)
     and ``--cudagraphs``."""
     import sac_common
 
@@ -96,9 +96,7 @@ def script_updates(mod, args, L, rb, stats):
     actor_update = ((lambda: mod.update_actor(L, data, stats)) if mod is sac_lambda  # noqa: E731
                     else (lambda: mod.update_actor(L, data, stats, diagnose=False)))
     if args.compile:
-        torch._dynamo.config.trace_autograd_ops = True
-        warm = sac_common.WarmGuards(2)
-        critic_update, actor_update = (warm.wrap(torch.compile(f, fullgraph=True)) for f in (critic_update, actor_update))
+        _, (critic_update, actor_update) = sac_common.compile_steps((critic_update, actor_update), 2)
     if args.cudagraphs:
         critic_update, actor_update = (sac_common.CudaGraphStep(f) for f in (critic_update, actor_update))
 

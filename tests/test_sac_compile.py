@@ -129,6 +129,26 @@ def test_warm_guards_switch_guard_checks_off_after_every_step_compiled_and_back_
     torch._dynamo.reset()
 
 
+def test_compile_steps_leaves_out_inductors_size_asserts():
+    """``compile_steps``'s graphs carry no per-call size and stride checks (the 1.3x of the loop at
+    hidden 64); the same step under plain ``torch.compile`` has them."""
+    from torch._inductor.utils import run_and_get_code
+
+    w, x = torch.randn(8, 8), torch.randn(4, 8)
+    step = lambda: torch.relu(x @ w).sum()  # noqa: E731
+    torch._dynamo.reset()
+    try:
+        _, plain = run_and_get_code(torch.compile(step, fullgraph=True))
+        torch._dynamo.reset()
+        warm, (fast,) = sac_common.compile_steps((step,), 1)
+        out, ours = run_and_get_code(fast)
+    finally:
+        sac_common.end_compiled()
+        torch._dynamo.reset()
+    assert "assert_size_stride(" in "".join(plain) and "assert_size_stride(" not in "".join(ours)
+    assert warm.pending == 0 and float(out) == pytest.approx(float(torch.relu(x @ w).sum()), rel=1e-5)
+
+
 def test_compiled_inductor_losses_equal_eager(tmp_path):
     """36 updates of a tiny PEGrad run (MLP, hidden 32), eager against inductor with
     ``fallback_random`` (the same random numbers): every logged loss within rtol 1e-3 / atol 1e-5
