@@ -241,12 +241,18 @@ def conf_extra() -> list[str]:
 def test_cpu_recipe_conf_lists_the_comparison():
     keys = {ln.split("=", 1)[0].strip(): ln.split("=", 1)[1].strip() for ln in open(CONF)
             if "=" in ln and not ln.lstrip().startswith("#")}
-    assert keys["tasks"] == "go2-saw" and {m.strip() for m in keys["methods"].split(",")} == {"ppo-pegrad", "ppo-penalty"}
+    assert keys["tasks"] == "go2-saw" and {m.strip() for m in keys["methods"].split(",")} == {"ppo-pegrad-tstep", "ppo-penalty"}
     assert keys["torque_penalties"] == "0.0002" and int(keys["total_timesteps"]) <= 15_000_000
     args = P.parse_args(conf_extra())  # the recipe parses, and is the CPU one
     args = getattr(args, "args", args)  # parse_args may box the Args (run_harness.Cli)
     assert args.cmd_curriculum and args.num_threads == 1 and args.env_threads == 1
-    assert args.num_envs * args.num_steps < P.Args().num_envs * P.Args().num_steps
+    assert args.num_envs * args.num_steps < P.Args().num_envs * P.Args().num_steps and args.kp == 80.0
+    # the PEGrad form that walks: its variant line parses, with the recipe's flags after it (as sweep.sh runs it)
+    variant = next(shlex.split(ln.split("=", 1)[1]) for ln in open(CONF) if ln.startswith("variant") and "ppo-pegrad-tstep" in ln)
+    assert variant[:2] == ["ppo-pegrad-tstep", "ppo_pegrad_go2.py"]
+    a = P.parse_args(variant[2:] + conf_extra())
+    a = getattr(a, "args", a)
+    assert (a.method, a.energy_terminal, a.projection, a.task_ref, a.step_basis) == ("pegrad", "bootstrap", "step", "ema", "ref+task")
 
 
 def test_cpu_recipe_tiny_run_evaluates_exports_and_acts(tmp_path):
