@@ -673,7 +673,6 @@ class Learner:
                "rescale_frac": (n_e > n_t).double(), "cos_task_energy": (d_t @ d_e) / (n_t * d_e.norm()).clamp_min(1e-300)}
         return {f"step/{k}": x.float() for k, x in out.items()}
 
-
     @torch.no_grad()
     def task_kl(self, obs: torch.Tensor, act: torch.Tensor, old_logp: torch.Tensor) -> torch.Tensor:
         """``--kl-source task``: the approximate KL from the rollout's policy to this one with this
