@@ -132,6 +132,10 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """ramp the projected energy step in linearly over this many actor updates (0: full size from the first)"""
     projection: Literal["plain", "adam", "step"] = "plain"
     """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm)"""
+    step_basis: Literal["ref", "ref+task"] = "ref"
+    """--projection step: what the energy step is projected orthogonal to: `ref` (the task direction,
+    --task-ref's g_R or its average) or `ref+task` (that and Adam's task step itself: Adam's step is not
+    along g_R, so an energy step orthogonal to g_R can still point against the task step)"""
     task_ref: Literal["minibatch", "ema"] = "ema"
     """what g_E is projected against and capped by: `minibatch` g_R (the paper) or `ema`, g_R averaged
     over updates with Adam's beta1 (bias-corrected), a less noisy task direction (docs/cpu_fidelity.md)"""
@@ -539,7 +543,8 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     It is projected orthogonal to the task direction (``ref``, ``--task-ref ema``, else g_R) and
     rescaled to at most ``||delta_task||``, so it leaves L_R unchanged to first order, momentum and
     per-coordinate scaling included (which the plain projection's energy part does not:
-    ``pegrad/mom_*``). Returns ``(delta_energy, stats)``; the caller takes Adam's step on g_R and
+    ``pegrad/mom_*``). ``--step-basis ref+task`` projects it orthogonal to ``delta_task`` as well, so
+    it takes back none of the task step (``cos_task_energy`` is logged either way). Returns ``(delta_energy, stats)``; the caller takes Adam's step on g_R and
     adds ``delta_energy`` where ``ok``. Under plain SGD this is Algorithm 1. Branch-free, as the
     rest of the update. (Dividing g_E's average by the task's denominator instead, as a first
     version did, concentrates the energy step on the coordinates g_R leaves still.) Both versions
@@ -559,6 +564,9 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     d_e = -lr * agent.m_energy.double() / (1 - b1 ** t) / den_e
     r = (g_r if ref is None else ref).double()
     d_e = d_e - (r @ d_e) / (r @ r).clamp_min(1e-300) * r
+    if agent.args.step_basis == "ref+task":  # and the task step's part orthogonal to r (Gram-Schmidt)
+        q = d_t - (r @ d_t) / (r @ r).clamp_min(1e-300) * r
+        d_e = d_e - (q @ d_e) / (q @ q).clamp_min(1e-300) * q
     n_t, n_e = torch.linalg.vector_norm(d_t), torch.linalg.vector_norm(d_e)
     d_e = d_e * (n_t / n_e.clamp_min(1e-300)).clamp(max=1.0)
     if ramp is not None:
@@ -566,7 +574,8 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     d_e = torch.where(ok_e, d_e, 0.0)
     gr = g_r.double()
     st = {"rescaled": (n_e > n_t).double(), "mom_dLR_task": gr @ d_t, "mom_dLR_energy": gr @ d_e,
-          "mom_energy_share": torch.linalg.vector_norm(d_e) / torch.linalg.vector_norm(d_t + d_e).clamp_min(1e-30)}
+          "mom_energy_share": torch.linalg.vector_norm(d_e) / torch.linalg.vector_norm(d_t + d_e).clamp_min(1e-30),
+          "cos_task_energy": (d_t @ d_e) / (n_t * torch.linalg.vector_norm(d_e)).clamp_min(1e-300)}
     if ref is not None:
         st.update(mom_dLRref_task=r @ d_t, mom_dLRref_energy=r @ d_e)
     return d_e.to(g_r.dtype), {k: x.float() for k, x in st.items()}
@@ -621,6 +630,8 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
 def main(args: Args | run_harness.Cli) -> None:
     args, ckpt = run_harness.resume_args(args, SCRIPT)
     sac_common.validate(args, ("diag_every", "energy_warmup"))
+    if args.step_basis != "ref" and args.projection != "step":
+        run_harness.fail(f"--step-basis {args.step_basis} needs --projection step (it projects Adam's energy step)")
     if args.energy_action == "mean" and args.energy_grad == "mean":
         run_harness.fail("--energy-action mean already reads the energy critic through the mean; keep --energy-grad sample")
     run_harness.seed_everything(args.seed, args.torch_deterministic)

@@ -406,12 +406,13 @@ def test_energy_twin_mean_is_autograd_of_its_loss():
     assert float((g_e - g_e_max).norm()) > 1e-6 * float(g_e.norm())
 
 
-@pytest.mark.parametrize("task_ref", ["minibatch", "ema"])
-def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(monkeypatch, task_ref):
+@pytest.mark.parametrize("task_ref,basis", [("minibatch", "ref"), ("ema", "ref"), ("ema", "ref+task")])
+def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(monkeypatch, task_ref, basis):
     """--projection step: the actor moves by Adam's step on g_R alone (its moments saw g_R alone) plus
     an Adam step of g_E with g_E's own moments, projected orthogonal to the task direction (g_R, or
-    its running average with --task-ref ema) and no longer than the task step; the logged
-    mom_dLR_energy is g_R . that energy step (0 for minibatch)."""
+    its running average with --task-ref ema), with --step-basis ref+task orthogonal to the task step
+    too, and no longer than the task step; the logged mom_dLR_energy is g_R . that energy step (0 for
+    minibatch) and cos_task_energy the cosine of the two steps (0 with ref+task)."""
     from tests.test_sac_compile import built
 
     seen = []
@@ -422,7 +423,7 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
         return real(g_r, g_e, precond, ref, **k)
 
     monkeypatch.setattr(sac_pegrad, "pegrad_project", spy)
-    args, L, rb, stats = built(sac_pegrad, "mlp", False, projection="step", task_ref=task_ref)
+    args, L, rb, stats = built(sac_pegrad, "mlp", False, projection="step", task_ref=task_ref, step_basis=basis)
     flat = lambda: torch.cat([p.detach().reshape(-1) for p in L.actor_params]).double()  # noqa: E731
     m_e, fired = torch.zeros(L.m_energy.numel(), dtype=torch.float64), []
     m_r, v_e = torch.zeros_like(m_e), torch.zeros_like(m_e)
@@ -449,12 +450,18 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
         r = (g_r if ref is None else ref).double()
         assert abs(float(r @ d_e)) < 1e-3 * float(r.norm() * d_e.norm())  # d_e: a float32 difference of parameters
         assert float(d_e.norm()) <= float(d_t.norm()) * (1 + 1e-4) and float(d_e.norm()) > 0.05 * float(d_t.norm())
-        if not out["pegrad/rescale_frac"]:  # uncapped: the projected Adam step of g_E itself
-            raw_n = -3e-4 * m_e / (1 - 0.9 ** t) / ((v_e / (1 - 0.999 ** t)).sqrt() + 1e-8)
-            r_ = (g_r if ref is None else ref).double()
-            torch.testing.assert_close(d_e, raw_n - (r_ @ raw_n) / (r_ @ r_) * r_, rtol=1e-3, atol=1e-7)
         raw = -3e-4 * m_e / (1 - 0.9 ** t) / ((v_e / (1 - 0.999 ** t)).sqrt() + 1e-8)  # g_E's own Adam step
-        assert float(torch.nn.functional.cosine_similarity(raw - (r @ raw) / (r @ r) * r, d_e, dim=0)) > 0.999
+        want = raw - (r @ raw) / (r @ r) * r
+        cos_te = float(torch.nn.functional.cosine_similarity(d_t, d_e, dim=0))
+        if basis == "ref+task":  # Gram-Schmidt: orthogonal to r and to the task step's part orthogonal to r
+            q = d_t - (r @ d_t) / (r @ r) * r
+            want = want - (q @ want) / (q @ q) * q
+            assert abs(cos_te) < 1e-3 and abs(float(out["pegrad/cos_task_energy"])) < 1e-6
+        else:
+            assert float(out["pegrad/cos_task_energy"]) == pytest.approx(cos_te, abs=1e-3)
+        if not out["pegrad/rescale_frac"]:  # uncapped: the projected Adam step of g_E itself
+            torch.testing.assert_close(d_e, want, rtol=1e-3, atol=1e-7)
+        assert float(torch.nn.functional.cosine_similarity(want, d_e, dim=0)) > 0.999
         tol = 1e-4 * float(g_r.norm() * d_e.norm())  # d_e is a float32 difference of parameters
         assert float(out["pegrad/mom_dLR_energy"]) == pytest.approx(float(g_r.double() @ d_e), rel=1e-3, abs=tol)
         fired.append(float(out["pegrad/rescale_frac"]))

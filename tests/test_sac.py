@@ -249,6 +249,7 @@ def run_cli(*argv):
     (["sac_pcgrad.py", "--arch", "transformer"], "unknown --arch 'transformer'; valid choices: simba, mlp"),
     (["sac_pegrad.py", "--resume", "tests/conftest.py"], "cannot read checkpoint"),
     (["sac_lambda.py", "--total-timesteps", "many"], "Error parsing --total-timesteps"),
+    (["sac_pegrad.py", "--step-basis", "ref+task"], "--step-basis ref+task needs --projection step"),
 ])
 def test_bad_cli_input_is_one_line(argv, msg):
     p = run_cli(*argv)
