@@ -331,7 +331,8 @@ def update_actor(agent: Learner, data: dict, obs_stats) -> dict:
         ok = ok & ok_alpha
         agent.refresh_alpha()
     agent.skipped.add_((~ok).long())
-    return {"losses/actor_loss": loss, "losses/actor_loss_task": loss_r, "losses/actor_loss_energy": loss_e}
+    return {"losses/actor_loss": loss, "losses/actor_loss_task": loss_r, "losses/actor_loss_energy": loss_e,
+            "losses/entropy": -logp.detach().mean()}
 
 
 def main(args: Args | run_harness.Cli) -> None:

@@ -451,7 +451,7 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
         agent.refresh_alpha()
     agent.skipped.add_((~ok).long())
     tags = {"conflict": "conflict_frac", "cos": "cos_gr_ge"}
-    return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e,
+    return {"losses/actor_loss": loss_r, "losses/actor_loss_energy": loss_e, "losses/entropy": -logp.detach().mean(),
             **{f"pcgrad/{tags.get(k, k)}": v for k, v in st.items()}}
 
 

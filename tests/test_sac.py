@@ -131,7 +131,7 @@ def test_script_end_to_end(tiny_runs, name):
     for tag in ("charts/episodic_return", "charts/episodic_length", "charts/episodic_energy",
                 "charts/episodic_energy_per_step", "charts/SPS", "eval/return", "eval/energy",
                 "eval/energy_per_step", "losses/qf1_loss", "losses/qf2_loss", "losses/qfe1_loss",
-                "losses/qfe2_loss", "losses/actor_loss", "losses/alpha"):
+                "losses/qfe2_loss", "losses/actor_loss", "losses/alpha", "losses/entropy"):
         assert tag in s, tag
     # gradient steps happened: losses logged after learning_starts, finite
     steps = [st for st, _ in s["losses/qf1_loss"]]
@@ -146,6 +146,10 @@ def test_script_end_to_end(tiny_runs, name):
             "sac_pcgrad": ["pcgrad/conflict_frac", "pcgrad/cos_gr_ge"], "sac_lambda": []}[name]
     for tag in diag:
         assert tag in s, tag
+    # the entropy estimate -E[log pi] of a tanh-squashed policy on [-1, 1] (act_dim 1): at most ln 2,
+    # the uniform's (+log pi logged instead would exceed it here), and it moves as alpha is tuned
+    ent = [v for _, v in s["losses/entropy"]]
+    assert all(np.isfinite(ent)) and max(ent) < np.log(2) + 0.05 and len(set(ent)) > 1, ent
     for tag in ("pegrad/rescale_frac", "pcgrad/conflict_frac"):
         if tag in s:
             assert all(0.0 <= v <= 1.0 for _, v in s[tag])
