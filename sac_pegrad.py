@@ -534,7 +534,7 @@ def task_ref_ema(agent: Learner, g_r: torch.Tensor) -> torch.Tensor:
 
 
 def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch.Tensor | None, ok: torch.Tensor,
-                ramp: torch.Tensor | None) -> tuple[torch.Tensor, dict]:
+                ramp: torch.Tensor | None, g_logp: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """``--projection step``: Algorithm 1 on the steps Adam takes, not on the gradients it is handed.
 
     Adam steps on g_R alone (its second moment from g_R, as ``--second-moment task``): ``delta_task``.
@@ -544,7 +544,9 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     rescaled to at most ``||delta_task||``, so it leaves L_R unchanged to first order, momentum and
     per-coordinate scaling included (which the plain projection's energy part does not:
     ``pegrad/mom_*``). ``--step-basis ref+task`` projects it orthogonal to ``delta_task`` as well, so
-    it takes back none of the task step (``cos_task_energy`` is logged either way). Returns ``(delta_energy, stats)``; the caller takes Adam's step on g_R and
+    it takes back none of the task step (``cos_task_energy`` is logged either way). ``g_logp``
+    (diagnostics): grad E[log pi] of this minibatch; then ``dH_task`` and ``dH_energy``, each step's
+    first-order change of the policy's entropy -E[log pi], are logged too. Returns ``(delta_energy, stats)``; the caller takes Adam's step on g_R and
     adds ``delta_energy`` where ``ok``. Under plain SGD this is Algorithm 1. Branch-free, as the
     rest of the update. (Dividing g_E's average by the task's denominator instead, as a first
     version did, concentrates the energy step on the coordinates g_R leaves still.) Both versions
@@ -578,6 +580,8 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
           "cos_task_energy": (d_t @ d_e) / (n_t * torch.linalg.vector_norm(d_e)).clamp_min(1e-300)}
     if ref is not None:
         st.update(mom_dLRref_task=r @ d_t, mom_dLRref_energy=r @ d_e)
+    if g_logp is not None:
+        st.update(dH_task=-(g_logp.double() @ d_t), dH_energy=-(g_logp.double() @ d_e))
     return d_e.to(g_r.dtype), {k: x.float() for k, x in st.items()}
 
 
@@ -598,7 +602,8 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     v_grad = g_r if args.second_moment == "task" else None  # what Adam's per-coordinate step size comes from
     if args.projection == "step":  # Adam steps on g_R; its step of g_E is projected after it (energy_step)
         ok = all_finite(unflatten(agent.actor_params, g_r))
-        d_e, step_st = energy_step(agent, g_r, g_e, ref, ok, st.get("energy_ramp"))
+        g_logp = parts["entropy"] / agent.alpha_t.clamp_min(1e-30) if diagnose else None  # parts: alpha grad E[log pi]
+        d_e, step_st = energy_step(agent, g_r, g_e, ref, ok, st.get("energy_ramp"), g_logp)
         st = {k: v for k, v in st.items() if k not in ("norm_ge_perp", "rescaled")} | step_st
         adam_apply(agent.actor_optimizer, agent.actor_params, unflatten(agent.actor_params, g_r), ok)
         with torch.no_grad():

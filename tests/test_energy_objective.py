@@ -423,6 +423,14 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
         return real(g_r, g_e, precond, ref, **k)
 
     monkeypatch.setattr(sac_pegrad, "pegrad_project", spy)
+    parts_seen, real_grads = [], sac_pegrad.actor_gradients
+
+    def spy_grads(*a, **k):  # the gradient parts of a diagnosing update (a dict filled in place)
+        out = real_grads(*a, **k)
+        parts_seen.append(a[8] if len(a) > 8 else k.get("parts"))
+        return out
+
+    monkeypatch.setattr(sac_pegrad, "actor_gradients", spy_grads)
     args, L, rb, stats = built(sac_pegrad, "mlp", False, projection="step", task_ref=task_ref, step_basis=basis)
     flat = lambda: torch.cat([p.detach().reshape(-1) for p in L.actor_params]).double()  # noqa: E731
     m_e, fired = torch.zeros(L.m_energy.numel(), dtype=torch.float64), []
@@ -433,7 +441,7 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
             for p in L.actor_params:
                 L.actor_optimizer.state[p]["exp_avg_sq"].mul_(1e6)
         before = flat()
-        out = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
+        out = sac_pegrad.update_actor(L, batch, stats, diagnose=k == 4)
         g_r, g_e, ref = seen[-1]
         # Adam's task step, from its moments after the step (they saw g_R alone)
         m_e = 0.9 * m_e + 0.1 * g_e.double()
@@ -464,6 +472,12 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
         assert float(torch.nn.functional.cosine_similarity(want, d_e, dim=0)) > 0.999
         tol = 1e-4 * float(g_r.norm() * d_e.norm())  # d_e is a float32 difference of parameters
         assert float(out["pegrad/mom_dLR_energy"]) == pytest.approx(float(g_r.double() @ d_e), rel=1e-3, abs=tol)
+        if k == 4:  # each step's first-order change of the entropy -E[log pi]: -grad E[log pi] . step
+            g_logp = parts_seen[-1]["entropy"].double() / float(L.alpha_t)
+            assert float(out["pegrad/dH_task"]) == pytest.approx(float(-(g_logp @ d_t)), rel=1e-3)
+            assert float(out["pegrad/dH_energy"]) == pytest.approx(float(-(g_logp @ d_e)), rel=1e-2, abs=1e-4 * float(g_logp.norm() * d_e.norm()))
+        else:
+            assert "pegrad/dH_task" not in out
         fired.append(float(out["pegrad/rescale_frac"]))
         assert "pegrad/norm_ge_perp" not in out
     assert min(fired) == 0.0 and max(fired) == 1.0  # both branches of the cap
