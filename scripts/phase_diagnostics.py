@@ -18,7 +18,8 @@ event files; a resumed run's re-logged steps replaced by the resumed session's).
        left out), a cell the mean over seeds [min, max over seeds], with the seeds' count when
        some seeds have no point there.
 
-The rows: the evaluation's return and energy per step, α (``losses/alpha``), the energy critic's
+The rows: the evaluation's return and energy per step, α (``losses/alpha``), the policy's entropy
+(``losses/entropy``), the task critic's TD loss (``losses/qf1_loss``), the energy critic's
 relative bias against the Monte-Carlo energy of the evaluated episodes (``eval/qe_rel_bias``), and
 PEGrad's ``pegrad/*``: how often the cap binds (``rescale_frac``), the cosine of the minibatch g_R
 with its running average (``cos_gr_ref``, ``--task-ref ema`` only), the norms, the applied energy
@@ -26,7 +27,9 @@ step's first-order effects on L_R and L_E (sac_optim.py's ``step_*``), and the r
 ``step_dLR_energy / |step_dLR_task|`` (and ``mom_dLR_energy / |mom_dLR_task|``, the same with Adam's
 momentum included, along g_R and along its running average):
 at each logged point, the energy step's first-order change of L_R over the size of the task step's
-(positive: the energy step undoes that share of the task step's progress). Base (``sac_lambda.py``)
+(positive: the energy step undoes that share of the task step's progress), and with
+``--projection step`` each applied step's first-order change of the entropy (``dH_task``,
+``dH_energy``). Base (``sac_lambda.py``)
 logs no ``pegrad/*``: its rows show the same task's learning phase for comparison.
 
 Defaults: ``--phases`` three equal phases of the longest run found; ``--base-phases``: per task,
@@ -52,6 +55,8 @@ ROWS = (
     ("return", "eval/return", "evaluation return (deterministic policy)"),
     ("energy/step", "eval/energy_per_step", "evaluation energy per step, Σ|τ|"),
     ("α", "losses/alpha", "entropy coefficient"),
+    ("entropy", "losses/entropy", "the policy's entropy −E[log π] on the minibatch (autotuning holds it at −dim(A))"),
+    ("Q_r loss", "losses/qf1_loss", "the first task critic's TD loss"),
     ("Q_e rel. bias", "eval/qe_rel_bias", "energy critic's bias against the Monte-Carlo discounted energy of the "
                                            "evaluated episodes, relative"),
     ("cap binds", "pegrad/rescale_frac", "share of updates whose projected g_E was cut to the cap"),
@@ -73,6 +78,8 @@ ROWS = (
     ("dL_E, E step", "pegrad/step_dLE_energy", "first-order change of L_E by the applied energy step"),
     ("dL_E, task step", "pegrad/step_dLE_task", "first-order change of L_E by the applied task step (Adam's "
                                                 "momentum included)"),
+    ("dH, task step", "pegrad/dH_task", "first-order change of the entropy by the applied task step (--projection step)"),
+    ("dH, E step", "pegrad/dH_energy", "first-order change of the entropy by the applied energy step (--projection step)"),
     ("E step raises L_E", "pegrad/step_energy_raises_LE", "share of updates whose applied energy step raises L_E"),
 )
 

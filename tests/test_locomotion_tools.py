@@ -179,7 +179,8 @@ def test_phase_diagnostics_on_crafted_runs(tmp_path):
         "pegrad/rescale_frac": [(50, 1.0), (100, 0.5), (150, 0.25), (250, 0.0), (300, float("nan"))],
         "pegrad/step_dLR_energy": [(50, 0.5), (150, -0.25)], "pegrad/step_dLR_task": [(50, -2.0), (150, -1.0)],
         "pegrad/mom_dLR_energy": [(50, 1.0), (150, 0.5)], "pegrad/mom_dLR_task": [(50, -4.0), (150, -1.0)],
-        "losses/alpha": [(50, 0.5), (150, 0.25), (250, 0.125)]})
+        "losses/alpha": [(50, 0.5), (150, 0.25), (250, 0.125)],
+        "losses/entropy": [(50, -3.0), (150, -5.0), (250, -7.0)], "pegrad/dH_energy": [(150, -0.5), (250, -1.5)]})
     write_events(root / "cheetah-run" / "pegrad" / "seed2", {
         **ev([0.0, 40.0, 50.0]), "pegrad/rescale_frac": [(50, 0.0), (150, 0.75)], "losses/alpha": [(50, 0.25)]})
     (root / "cheetah-run" / "pegrad" / "seed2" / "DONE").write_text("300\n")
@@ -195,6 +196,9 @@ def test_phase_diagnostics_on_crafted_runs(tmp_path):
     # alpha: seed 1 0.5 and (0.25 + 0.125)/2; seed 2 only in phase 1
     assert rows[("α", "PEGrad")] == ["0.375 [0.25, 0.5]", "0.188 (n=1 of 2)"]
     assert rows[("α", "Base")] == ["–", "1"]
+    # entropy and the energy step's dH: seed 1 only (seed 2 logs neither)
+    assert rows[("entropy", "PEGrad")] == ["-3 (n=1 of 2)", "-6 (n=1 of 2)"]
+    assert rows[("dH, E step", "PEGrad")] == ["–", "-1 (n=1 of 2)"]
     # the ratio per point: 0.5 / 2 = 0.25 and -0.25 / 1 = -0.25; seed 2 logs no step_* rows
     assert rows[("dL_R ratio, E/task", "PEGrad")] == ["0.25 (n=1 of 2)", "-0.25 (n=1 of 2)"]
     # with the momentum: 1 / 4 and 0.5 / 1; no run logs mom_dLRref_*, so that row is empty
