@@ -245,7 +245,7 @@ def test_cpu_recipe_conf_lists_the_comparison():
     assert keys["torque_penalties"] == "0.0002" and int(keys["total_timesteps"]) <= 15_000_000
     args = P.parse_args(conf_extra())  # the recipe parses, and is the CPU one
     args = getattr(args, "args", args)  # parse_args may box the Args (run_harness.Cli)
-    assert args.cmd_curriculum and args.num_threads == 1 and args.env_threads == 1
+    assert args.cmd_curriculum and args.cmd_curriculum_step == 0.01 and args.num_threads == 1 and args.env_threads == 1
     assert args.num_envs * args.num_steps < P.Args().num_envs * P.Args().num_steps and args.kp == 80.0
     # the PEGrad form that walks: its variant line parses, with the recipe's flags after it (as sweep.sh runs it)
     variant = next(shlex.split(ln.split("=", 1)[1]) for ln in open(CONF) if ln.startswith("variant") and "ppo-pegrad-tstep" in ln)
