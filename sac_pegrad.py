@@ -574,10 +574,10 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     if ramp is not None:
         d_e = d_e * ramp
     d_e = torch.where(ok_e, d_e, 0.0)
-    gr = g_r.double()
+    gr, n_applied = g_r.double(), torch.linalg.vector_norm(d_e)  # the energy step as applied (capped, ramped, masked)
     st = {"rescaled": (n_e > n_t).double(), "mom_dLR_task": gr @ d_t, "mom_dLR_energy": gr @ d_e,
-          "mom_energy_share": torch.linalg.vector_norm(d_e) / torch.linalg.vector_norm(d_t + d_e).clamp_min(1e-30),
-          "cos_task_energy": (d_t @ d_e) / (n_t * torch.linalg.vector_norm(d_e)).clamp_min(1e-300)}
+          "mom_energy_share": n_applied / torch.linalg.vector_norm(d_t + d_e).clamp_min(1e-30),
+          "cos_task_energy": (d_t @ d_e) / (n_t * n_applied).clamp_min(1e-300)}
     if ref is not None:
         st.update(mom_dLRref_task=r @ d_t, mom_dLRref_energy=r @ d_e)
     if g_logp is not None:
