@@ -65,6 +65,12 @@ SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 
 @dataclass
 class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...: run_harness.RunArgs, SacRunArgs
+    """PEGrad-SAC. The energy defaults (--task-ref ema --energy-cap task --second-moment task, the
+    paper's loss, units and projection) meet the CPU fidelity target on 3 of its 4 small tasks with
+    5 seeds, more than any other form. On locomotion no form meets the target yet (cheetah-run,
+    quadruped-walk; docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written: --task-ref minibatch
+    --energy-cap ref --second-moment update."""
+
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
     FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref", "second_moment": "update"}
     exp_name: str = SCRIPT

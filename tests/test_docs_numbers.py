@@ -136,3 +136,22 @@ def test_paper_sweeps_run_the_default_next_to_the_pinned_paper_form(conf, n_task
     d = subprocess.run(["bash", REPO / "scripts" / "sweep.sh", "--dry-run", "--config", REPO / "scripts" / "sweeps" / conf,
                         "--root", tmp_path], capture_output=True, text=True)
     assert d.returncode == 0 and len(d.stdout.splitlines()) == n_tasks * 8 * 3, d.stderr
+
+
+def test_sac_pegrad_help_names_the_defaults_flags_and_evidence():
+    """`sac_pegrad.py --help` opens with the energy defaults, the page that measures them, and the flags
+    of Algorithm 1 as written; the flags it names are the ones the script runs with."""
+    import re
+
+    import sac_pegrad
+    p = subprocess.run([sys.executable, REPO / "sac_pegrad.py", "--help"], capture_output=True, text=True, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    head = " ".join(p.stdout.split("options")[0].split())
+    defaults = re.search(r"energy defaults \(([^,]*),", head).group(1)
+    paper = re.search(r"Algorithm 1 as written: ([^.]*)\.", head).group(1)
+    pairs = lambda s: dict(re.findall(r"--([a-z-]+) ([a-z+]+)", s))  # noqa: E731
+    assert pairs(defaults) == {f.replace("_", "-"): getattr(sac_pegrad.Args, f) for f in
+                               ("task_ref", "energy_cap", "second_moment")}
+    assert pairs(paper) == {k.replace("_", "-"): v for k, v in sac_pegrad.Args.FORMER_DEFAULTS.items()}
+    page = re.search(r"(docs/[\w/]+\.md)", head).group(1)
+    assert (REPO / page).is_file() and "### Locomotion" in (REPO / page).read_text(encoding="utf-8")
