@@ -67,7 +67,8 @@ SCRIPT = os.path.splitext(os.path.basename(__file__))[0]
 class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...: run_harness.RunArgs, SacRunArgs
     """PEGrad-SAC. The energy defaults (--task-ref ema --energy-cap task --second-moment task, the
     paper's loss, units and projection) meet the CPU fidelity target on 3 of its 4 small tasks with
-    5 seeds, more than any other form. On locomotion no form meets the target yet (cheetah-run,
+    5 seeds (final evaluation and 60k-100k), more than any other form, with less energy than Base on
+    every task. On locomotion no form meets the target yet (cheetah-run,
     quadruped-walk; docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written: --task-ref minibatch
     --energy-cap ref --second-moment update."""
 
@@ -113,11 +114,7 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """entropy coefficient: fixed with --no-autotune, else the initial value of the tuned one"""
     autotune: bool = True
     """automatic entropy tuning towards entropy -act_dim (LeanRL's default, which the paper built on)"""
-    # defaults: the paper's loss, units and projection, with --task-ref ema --energy-cap task
-    # --second-moment task: in the CPU fidelity benchmark it used less energy than Base on every task,
-    # met the target on as many tasks as any form (final evaluation) and on the most (60k-100k), and
-    # kept Base's return; with 5 seeds it meets it on 3 of 4 tasks under both selections (the
-    # numbers: README, "PEGrad's default"; the runs: docs/cpu_fidelity.md).
+    # the energy options' defaults and the evidence behind them: the class docstring (printed by --help)
     energy_loss: Literal["paper", "critic"] = "paper"
     """actor energy loss: `paper` E[alpha log pi + Q_e] (the paper's L_E) or `critic` E[Q_e]"""
     energy_units: Literal["raw", "normalised"] = "raw"
