@@ -511,6 +511,12 @@ def scorecard(rows: list[dict], energy_max: float, return_min: float, auc_min: f
     return lines
 
 
+def matched_value(v: float) -> str:
+    """A matched-return table's cell value: 3 significant digits, whole numbers from 1000 up
+    (2034, not 2.03e+03, so a page can quote the table's numbers as they read)."""
+    return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.3g}"
+
+
 def energy_by_return(runs: list[Run], edges: list[float], energy: str) -> list[str]:
     """Per task and method, the mean energy of every evaluation (all runs, all steps) whose return
     falls in each bin of ``edges``: energy at matched return, which a comparison of selected
@@ -537,7 +543,7 @@ def energy_by_return(runs: list[Run], edges: list[float], energy: str) -> list[s
             cells = []
             for a, b in bins:
                 sel = (rv >= a) & (rv < b)
-                cells.append(f"{ev[sel].mean():.3g} ({int(sel.sum())})" if sel.any() else "–")
+                cells.append(f"{matched_value(ev[sel].mean())} ({int(sel.sum())})" if sel.any() else "–")
             lines.append(f"| {method_label(m)} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
