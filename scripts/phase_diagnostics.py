@@ -41,7 +41,6 @@ evaluation's scalars need the run dirs (a ``runs.csv`` of plot.py holds return a
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -113,10 +112,7 @@ def default_phases(runs: list[plot.Run]) -> list[float]:
     return [0.0, last / 3, 2 * last / 3, float(last)]
 
 
-def _fmt(x: float) -> str:
-    if x is None or not math.isfinite(x):
-        return "–"
-    return f"{x:.0f}" if 999.5 <= abs(x) < 1e6 else f"{x:.3g}"  # 1646, not 1.65e+03
+_fmt = plot.readable  # 1646, not 1.65e+03
 
 
 def _k(x: float) -> str:

@@ -511,10 +511,13 @@ def scorecard(rows: list[dict], energy_max: float, return_min: float, auc_min: f
     return lines
 
 
-def matched_value(v: float) -> str:
-    """A matched-return table's cell value: 3 significant digits, whole numbers from 1000 up
-    (2034, not 2.03e+03, so a page can quote the table's numbers as they read)."""
-    return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.3g}"
+def readable(x: float | None) -> str:
+    """A table cell's number as a page can quote it: 3 significant digits, whole numbers from 1000
+    to a million (1646, not 1.65e+03), "–" for none. The matched-return table and
+    phase_diagnostics.py print with it."""
+    if x is None or not math.isfinite(x):
+        return "–"
+    return f"{x:.0f}" if 999.5 <= abs(x) < 1e6 else f"{x:.3g}"
 
 
 def energy_by_return(runs: list[Run], edges: list[float], energy: str) -> list[str]:
@@ -543,7 +546,7 @@ def energy_by_return(runs: list[Run], edges: list[float], energy: str) -> list[s
             cells = []
             for a, b in bins:
                 sel = (rv >= a) & (rv < b)
-                cells.append(f"{matched_value(ev[sel].mean())} ({int(sel.sum())})" if sel.any() else "–")
+                cells.append(f"{readable(ev[sel].mean())} ({int(sel.sum())})" if sel.any() else "–")
             lines.append(f"| {method_label(m)} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines

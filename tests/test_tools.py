@@ -1027,8 +1027,9 @@ def test_plot_energy_at_matched_return(plot_sweep, tmp_path):
 def test_matched_return_cells_read_as_plain_numbers():
     """Energies of thousands per step (the quadruped's) print whole, not as 2.03e+03."""
     import plot
-    assert [plot.matched_value(v) for v in (2034.6, 999.4, 6.125, 0.01783, -1500.2)] == \
+    assert [plot.readable(v) for v in (2034.6, 999.4, 6.125, 0.01783, -1500.2)] == \
         ["2035", "999", "6.12", "0.0178", "-1500"]
+    assert plot.readable(999.6) == "1000" and plot.readable(float("nan")) == "–"
 
 
 def test_plot_grid_gives_a_method_one_colour_in_every_panel():
