@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
@@ -303,3 +304,98 @@ def test_locomotion_conf_tunes_on_two_tasks_and_pins_every_energy_option(tmp_pat
     assert [paper[paper.index(f) + 1] for f in ENERGY_FLAGS] == ["paper", "raw", "plain", "sample", "minibatch", "ref", "update"]
     default = cmds[("cheetah-run", "pegrad-ema-taskcap-vtask", "seed1")]
     assert [default[default.index(f) + 1] for f in ENERGY_FLAGS] == ["paper", "raw", "plain", "sample", "ema", "task", "task"]
+
+
+# ============================================================================ critic_gradient_check.py
+import critic_gradient_check as cgc  # noqa: E402
+
+
+class _AnalyticCritics(torch.nn.Module):
+    """Members 0, 1: Q_r = a . w and a . w + 1 (the twin's min is a . w); members 2, 3: the energy
+    critic as the scripts store it, divided by the energy scale: sum gear |a| / scale, and 1 less."""
+
+    def __init__(self, w, gear, scale):
+        super().__init__()
+        self.w, self.gear, self.scale = torch.as_tensor(w, dtype=torch.float32), torch.as_tensor(gear, dtype=torch.float32), scale
+
+    def forward(self, obs, act):
+        q_r = act @ self.w
+        q_e = (act.abs() * self.gear).sum(-1) / self.scale
+        return torch.stack([q_r, q_r + 1, q_e, q_e - 1])
+
+
+def test_critic_gradient_check_finite_differences_match_cheetah_motor_energy():
+    """cheetah-run's actuators are motors (force = ctrl): one step's energy is sum_m gear_m |a_m|
+    exactly, so with a one-step horizon the finite difference of the energy is gear * sign(a); and
+    the restored state makes both branches start where the policy left off (not a fresh reset)."""
+    import envs
+
+    env = envs.make_env("cheetah-run", seed=0)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, 6))
+    state = envs.env_state(env)
+    gear = env.unwrapped.physics.model.actuator_gear[:, 0].copy()
+    act = np.array([0.5, -0.3, 0.7, -0.8, 0.2, -0.6])
+    d_r, d_e = cgc.finite_differences(env, state, act, lambda o: np.zeros(6), eps=0.05, horizons=[1, 3], gamma=0.99)
+    np.testing.assert_allclose(d_e[0], gear * np.sign(act), rtol=1e-6)
+    # after the first step the policy acts the same on both branches (zero action: no force, no energy)
+    np.testing.assert_allclose(d_e[1], gear * np.sign(act), rtol=1e-6)
+    assert d_r.shape == (2, 6) and np.all(np.isfinite(d_r))
+    # a branch from the saved state repeats exactly; from a reset it would not
+    r, e = cgc.branch(env, state, act, lambda o: act, horizons=[10, 1], gamma=0.99)
+    np.testing.assert_allclose(e, [e[0], (np.abs(act) * gear).sum()])  # in the order asked: H 10, then H 1
+    np.testing.assert_allclose(e[0], (np.abs(act) * gear).sum() * (1 - 0.99 ** 10) / (1 - 0.99))
+    assert np.array_equal(np.stack(cgc.branch(env, state, act, lambda o: act, horizons=[10, 1], gamma=0.99)), np.stack([r, e]))
+    env.reset(seed=1)
+    assert np.array_equal(np.stack(cgc.branch(env, state, act, lambda o: act, horizons=[10, 1], gamma=0.99)), np.stack([r, e]))
+
+
+def test_critic_gradient_check_reads_the_critics_as_the_actor_does():
+    """grad Q_r from the task twin's min; grad Q_e from the twin's max (--energy-twin max) in env
+    units (the stored critic times the energy scale) or the twin's mean (--energy-twin mean)."""
+    import sac_pegrad
+
+    gear, w, scale = np.array([3.0, 2.0, 1.0]), np.array([0.1, -0.2, 0.3]), 4.0
+    args = sac_pegrad.Args(arch="mlp", hidden_dim=8, cuda=False)
+    agent = sac_pegrad.Learner(args, 5, 3, "cpu")
+    agent.qf = _AnalyticCritics(w, gear, scale)
+    act = np.array([0.4, -0.5, 0.6])
+    g_r, g_e = cgc.critic_grads(sac_pegrad, args, agent, None, scale, np.zeros(5), act)
+    np.testing.assert_allclose(g_r, w, rtol=1e-6)
+    np.testing.assert_allclose(g_e, gear * np.sign(act), rtol=1e-6)
+    args.energy_twin = "mean"
+    np.testing.assert_allclose(cgc.critic_grads(sac_pegrad, args, agent, None, scale, np.zeros(5), act)[1],
+                               gear * np.sign(act), rtol=1e-6)
+
+
+def test_critic_gradient_check_end_to_end_and_its_errors(tmp_path):
+    """A checkpoint as the scripts write it (the learner's parts, args, normaliser, energy scale):
+    one state, a short horizon, a table row with finite cosines; bad input: one line, no traceback."""
+    import dataclasses
+
+    import sac_common
+    import sac_pegrad
+
+    torch.manual_seed(0)
+    args = sac_pegrad.Args(env="cheetah-run", arch="mlp", hidden_dim=8, cuda=False)
+    agent = sac_pegrad.Learner(args, 17, 6, "cpu")
+    norm = sac_common.ObsNormalizer(17)
+    ck = {**agent.state_dict(), "script": "sac_pegrad", "args": dataclasses.asdict(args), "obs_dim": 17, "act_dim": 6,
+          "obs_rms": norm.state_dict(), "energy_scale": 2.5, "global_step": 1234}
+    path = tmp_path / "last.pt"
+    torch.save(ck, path)
+    res = cgc.check(str(path), n_states=1, horizons=[1, 3], eps=0.05, seed=0)
+    assert res["env"] == "cheetah-run" and res["step"] == 1234 and [r["horizon"] for r in res["rows"]] == [1, 3]
+    row = res["rows"][0]
+    assert all(np.isfinite(row[k]) and -1 <= row[k] <= 1 for k in ("cos_e", "floor_e", "energy_gain"))
+    assert all(np.isnan(row[k]) or -1 <= row[k] <= 1 for k in ("cos_r", "floor_r", "cost"))  # nan: no reward yet
+    assert row["ratio_e"] > 0 and (np.isnan(row["ratio_r"]) or row["ratio_r"] > 0)
+    md = cgc.table([res], 0.05)
+    assert "| cheetah-run | 1234 | 1 | 1 |" in md and "| cheetah-run | 1234 | 3 | 1 |" in md and md.count("\n| ") == 4 and md.splitlines()[2].count("|") == 17 == md.splitlines()[-1].count("|")
+    p = sh([PY, REPO / "scripts" / "critic_gradient_check.py", tmp_path / "nothing"], check=False)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "no checkpoint at" in p.stderr
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    p = sh([PY, REPO / "scripts" / "critic_gradient_check.py", tmp_path / "bad.pt"], check=False)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "cannot read" in p.stderr

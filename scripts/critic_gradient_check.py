@@ -1,0 +1,244 @@
+"""How accurate are a SAC checkpoint's critics' action-gradients? Critic against finite differences.
+
+    python scripts/critic_gradient_check.py runs/cpu_locomotion_300k/quadruped-walk/base/seed1
+    python scripts/critic_gradient_check.py RUN_DIR_A RUN_DIR_B --states 16 --horizons 1 10 30 100 --out check.md
+
+The actor's two gradients reach the policy through the critics' action-gradients, ``grad_a Q_r``
+and ``grad_a Q_e`` at the policy's action. This measures them against the truth of the simulator:
+at ``--states`` on-policy states (the deterministic policy run from a reset for a random number of
+steps), each action coordinate is moved by ``±eps`` (one step), the policy then continues
+deterministically from the same saved physics state, and the discounted reward and energy of
+each branch over the first H steps (each of ``--horizons``, from one rollout) give a central
+finite difference ``d_r``, ``d_e`` (per unit of action). The same with ``eps/2`` gives a second
+estimate, whose cosine with the first is the finite differences' own noise floor: over long
+horizons contacts make the rollouts chaotic and the floor falls towards 0, so only horizons with
+a high floor measure the critic; the critic's gradient also holds the effects beyond H.
+
+Per checkpoint and horizon (one table row each, medians over the states [25 %, 75 % quantiles]):
+
+- ``cos(grad Q_r, d_r)``, ``cos(grad Q_e, d_e)``: does the critic point where the simulator does?
+  (Q_r: the twin's min, Q_e: the twin combination the run trained with, as the actor reads them;
+  Q_e in env units, the checkpoint's energy scale undone.)
+- ``|grad Q| / |d|``: the critic's gradient norm against the simulator's.
+- ``FD floor``: cos(d(eps), d(eps/2)) for reward and energy.
+- ``return along the energy direction``: the action direction PEGrad moves along for energy,
+  ``u_E`` = ``-grad Q_e`` made orthogonal to ``grad Q_r`` (unit norm), measured by the simulator:
+  ``cos(u_E, d_r)``. 0 is what the projection promises (no first-order change of the return); a
+  negative value is return lost, in units of the steepest true ascent (``cos(grad Q_r, d_r)`` is
+  the task direction's own share on the same scale).
+- ``energy along the energy direction``: ``-cos(u_E, d_e)``: positive where moving along it really
+  lowers the energy-to-go.
+- ``pooled``: the same cosines of the states' vectors stacked into one (the action-gradient field
+  over all the states, as a minibatch's actor gradient sums them; larger gradients weigh more).
+
+The critics were trained for the stochastic policy, the rollouts follow the deterministic one, so
+part of any gap is that difference, not the critic's error. Actions are clipped to [-1, 1]; a
+coordinate at the bound gets a one-sided difference.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def fail(msg: str) -> None:
+    sys.exit(f"critic_gradient_check.py: error: {msg}")
+
+
+def load(path: str):
+    """(module, args, learner, obs_stats, energy_scale) of a checkpoint file or run dir."""
+    import sac_common
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "checkpoints" / "last.pt"
+    if not p.is_file():
+        fail(f"no checkpoint at {p} (give a run dir with checkpoints/last.pt, or a .pt file)")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 -- any unreadable file gets the same one-line error
+        fail(f"cannot read {p}: {type(e).__name__}: {e}")
+    script = ckpt.get("script")
+    if script not in ("sac_pegrad", "sac_lambda", "sac_pcgrad"):
+        fail(f"{p} was written by {script!r}; this check reads SAC checkpoints (sac_pegrad, sac_lambda, sac_pcgrad)")
+    mod = importlib.import_module(script)
+    fields = {f.name for f in mod.Args.__dataclass_fields__.values()}
+    args = mod.Args(**{k: v for k, v in ckpt["args"].items() if k in fields})
+    args.cuda = False
+    agent = mod.Learner(args, ckpt["obs_dim"], ckpt["act_dim"], "cpu")
+    agent.load_state_dict(ckpt)
+    norm = sac_common.ObsNormalizer(ckpt["obs_dim"])
+    norm.load_state_dict(ckpt["obs_rms"])
+    scale = float(ckpt.get("energy_scale") or 1.0)
+    return mod, args, agent, norm.torch_stats(), scale, int(ckpt.get("global_step", 0))
+
+
+def critic_grads(mod, args, agent, stats, scale, obs, act):
+    """grad_a of Q_r (twin min) and Q_e (the run's twin combination, env units) at (obs, act)."""
+    import sac_common
+
+    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
+    a = torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
+    q = agent.qf(o, a)[:, 0]
+    q_r = torch.minimum(q[0], q[1])
+    how = getattr(args, "energy_twin", "max")
+    q_e = scale * (torch.maximum(q[2], q[3]) if how == "max" else 0.5 * (q[2] + q[3]))
+    g_r = torch.autograd.grad(q_r, a, retain_graph=True)[0][0]
+    g_e = torch.autograd.grad(q_e, a)[0][0]
+    return g_r.double().numpy(), g_e.double().numpy()
+
+
+def branch(env, state, first_action, policy, horizons, gamma: float):
+    """Discounted reward and energy of ``first_action`` then the deterministic policy, from ``state``,
+    over the first H steps for each H of ``horizons``: two arrays (an episode's end stops the sums)."""
+    import envs
+
+    env = envs.restore_env(env, state)
+    hs = sorted(set(int(h) for h in horizons))
+    rets, ens = [], []
+    ret = en = 0.0
+    disc, a, done = 1.0, first_action, False
+    for t in range(1, hs[-1] + 1):
+        if not done:
+            obs, r, term, trunc, info = env.step(a)
+            ret += disc * r
+            en += disc * info["energy"]
+            disc *= gamma
+            done = term or trunc
+            a = None if done else policy(obs)
+        if t in hs:
+            rets.append(ret)
+            ens.append(en)
+    order = [hs.index(int(h)) for h in horizons]
+    return np.asarray(rets)[order], np.asarray(ens)[order]
+
+
+def finite_differences(env, state, act, policy, eps, horizons, gamma):
+    """Central differences of the discounted reward and energy in each action coordinate:
+    two arrays (len(horizons), act_dim)."""
+    d_r, d_e = np.zeros((len(horizons), act.size)), np.zeros((len(horizons), act.size))
+    for j in range(act.size):
+        hi, lo = act.copy(), act.copy()
+        hi[j], lo[j] = min(act[j] + eps, 1.0), max(act[j] - eps, -1.0)
+        (r1, e1), (r0, e0) = (branch(env, state, x, policy, horizons, gamma) for x in (hi, lo))
+        d_r[:, j], d_e[:, j] = (r1 - r0) / (hi[j] - lo[j]), (e1 - e0) / (hi[j] - lo[j])
+    return d_r, d_e
+
+
+def cos(x, y) -> float:
+    n = np.linalg.norm(x) * np.linalg.norm(y)
+    return float(x @ y / n) if n > 0 else float("nan")
+
+
+def ratio(x, y) -> float:
+    n = np.linalg.norm(y)
+    return float(np.linalg.norm(x) / n) if n > 0 else float("nan")
+
+
+def check(path: str, n_states: int, horizons, eps: float, seed: int) -> dict:
+    import envs
+    import sac_common
+
+    mod, args, agent, stats, scale, step = load(path)
+    env = sac_common.make_env(args, seed=seed)
+    rng = np.random.default_rng(seed)
+
+    @torch.no_grad()
+    def policy(obs):
+        o = sac_common.normalize(torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1), stats)
+        return agent.actor.act(o)[0].numpy().astype(np.float64)
+
+    rows = []
+    for k in range(n_states):
+        obs, _ = env.reset(seed=seed + k)
+        for _ in range(int(rng.integers(100, 1000 - max(horizons)))):  # dm_control episodes: 1000 steps
+            obs, _, term, trunc, _ = env.step(policy(obs))
+            if term or trunc:
+                obs, _ = env.reset()
+        state, act = envs.env_state(env), policy(obs)
+        g_r, g_e = critic_grads(mod, args, agent, stats, scale, obs, act)
+        fd_r, fd_e = finite_differences(env, state, act, policy, eps, horizons, args.gamma)
+        fd_r2, fd_e2 = finite_differences(env, state, act, policy, eps / 2, horizons, args.gamma)
+        env = envs.restore_env(env, state)
+        u_r = g_r / max(np.linalg.norm(g_r), 1e-300)
+        u_e = -(g_e - (g_e @ u_r) * u_r)
+        u_e /= max(np.linalg.norm(u_e), 1e-300)
+        for i, h in enumerate(horizons):
+            d_r, d_e = fd_r[i], fd_e[i]
+            rows.append({"horizon": h, "cos_r": cos(g_r, d_r), "cos_e": cos(g_e, d_e),
+                         "ratio_r": ratio(g_r, d_r), "ratio_e": ratio(g_e, d_e),
+                         "floor_r": cos(d_r, fd_r2[i]), "floor_e": cos(d_e, fd_e2[i]),
+                         "cost": cos(u_e, d_r), "energy_gain": -cos(u_e, d_e),
+                         "vec": (g_r, g_e, d_r, d_e, u_e)})
+    env.close()
+    return {"path": path, "env": args.env, "step": step, "horizons": list(horizons), "rows": rows}
+
+
+def q(vals) -> str:
+    v = np.asarray([x for x in vals if np.isfinite(x)], float)
+    if v.size == 0:
+        return "–"
+    a, b, c = np.quantile(v, [0.25, 0.5, 0.75])
+    return f"{b:.2f} [{a:.2f}, {c:.2f}]"
+
+
+def f2(x: float) -> str:
+    return f"{x:.2f}" if np.isfinite(x) else "–"
+
+
+def pooled(rows, i: int, j: int) -> float:
+    """cos of the states' vectors ``i`` and ``j`` stacked (one action field over all states, as a
+    batch's actor gradient sums them; states with larger gradients weigh more); nan-free rows only."""
+    ok = [r["vec"] for r in rows if np.all(np.isfinite(r["vec"][i])) and np.all(np.isfinite(r["vec"][j]))]
+    return cos(np.concatenate([v[i] for v in ok]), np.concatenate([v[j] for v in ok])) if ok else float("nan")
+
+
+def table(results: list[dict], eps: float) -> str:
+    head = ("| run | env | step | H | states | cos(∇Q_r, d_r) | cos(∇Q_e, d_e) | ‖∇Q_r‖/‖d_r‖ | ‖∇Q_e‖/‖d_e‖ "
+            "| FD floor r | FD floor e | return along the energy direction | energy along the energy direction "
+            "| pooled: cos(∇Q_r, d_r) | cos(∇Q_e, d_e) | return along the energy direction |")
+    lines = [f"Critic action-gradients against finite differences of H-step discounted rollouts "
+             f"(eps {eps}, deterministic continuation); medians over states [25 %, 75 %].", "", head,
+             "|" + " --- |" * 16]
+    for r in results:
+        for h in r["horizons"]:
+            rs = [x for x in r["rows"] if x["horizon"] == h]
+            col = lambda k: [x[k] for x in rs]  # noqa: E731, B023
+            lines.append(f"| {r['path']} | {r['env']} | {r['step']} | {h} | {len(rs)} | {q(col('cos_r'))} "
+                         f"| {q(col('cos_e'))} | {q(col('ratio_r'))} | {q(col('ratio_e'))} | {q(col('floor_r'))} "
+                         f"| {q(col('floor_e'))} | {q(col('cost'))} | {q(col('energy_gain'))} "
+                         f"| {f2(pooled(rs, 0, 2))} | {f2(pooled(rs, 1, 3))} | {f2(pooled(rs, 4, 2))} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("runs", nargs="+", help="run dirs (checkpoints/last.pt) or checkpoint files")
+    p.add_argument("--states", type=int, default=16, help="on-policy states per checkpoint")
+    p.add_argument("--horizons", type=int, nargs="+", default=[1, 10, 30, 100],
+                   help="steps of each branch's discounted sums (one rollout of the longest gives all)")
+    p.add_argument("--eps", type=float, default=0.05, help="action perturbation of the finite differences")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="also write the markdown table here")
+    a = p.parse_args(argv)
+    if a.states < 1 or not all(1 <= h <= 800 for h in a.horizons) or not 0 < a.eps <= 0.5:
+        fail("need --states >= 1, every --horizons in 1..800 (the state is drawn in a 1000-step episode), 0 < --eps <= 0.5")
+    torch.set_num_threads(1)
+    md = table([check(r, a.states, a.horizons, a.eps, a.seed) for r in a.runs], a.eps)
+    print(md)
+    if a.out:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        Path(a.out).write_text(md)
+
+
+if __name__ == "__main__":
+    main()
