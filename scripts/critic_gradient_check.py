@@ -31,8 +31,11 @@ Per checkpoint and horizon (one table row each, medians over the states [25 %, 7
 - ``pooled``: the same cosines of the states' vectors stacked into one (the action-gradient field
   over all the states, as a minibatch's actor gradient sums them; larger gradients weigh more).
 
-The critics were trained for the stochastic policy, the rollouts follow the deterministic one, so
-part of any gap is that difference, not the critic's error. Actions are clipped to [-1, 1]; a
+The critics were trained for the stochastic policy. With ``--continuation mean`` (the default) the
+rollouts follow the deterministic one, so part of any gap is that difference, not the critic's
+error; ``--continuation sample`` follows the stochastic policy instead, with the same noise
+sequence on every branch of a state (common random numbers), so the branches differ only by
+the perturbed first action and where it leads. Actions are clipped to [-1, 1]; a
 coordinate at the bound gets a one-sided difference.
 """
 from __future__ import annotations
@@ -98,11 +101,14 @@ def critic_grads(mod, args, agent, stats, scale, obs, act):
 
 
 def branch(env, state, first_action, policy, horizons, gamma: float):
-    """Discounted reward and energy of ``first_action`` then the deterministic policy, from ``state``,
-    over the first H steps for each H of ``horizons``: two arrays (an episode's end stops the sums)."""
+    """Discounted reward and energy of ``first_action`` then ``policy``, from ``state``, over the
+    first H steps for each H of ``horizons``: two arrays (an episode's end stops the sums). A
+    policy with a ``reset()`` (a stochastic continuation) restarts its noise sequence first."""
     import envs
 
     env = envs.restore_env(env, state)
+    if hasattr(policy, "reset"):
+        policy.reset()
     hs = sorted(set(int(h) for h in horizons))
     rets, ens = [], []
     ret = en = 0.0
@@ -144,7 +150,28 @@ def ratio(x, y) -> float:
     return float(np.linalg.norm(x) / n) if n > 0 else float("nan")
 
 
-def check(path: str, n_states: int, horizons, eps: float, seed: int) -> dict:
+class SampledContinuation:
+    """The stochastic policy, tanh(mean + std * noise), its noise from a generator that ``reset()``
+    restarts at ``seed``: every branch of a state sees the same noise sequence."""
+
+    def __init__(self, actor, stats, seed: int):
+        self.actor, self.stats, self.seed = actor, stats, seed
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+
+    @torch.no_grad()
+    def __call__(self, obs):
+        import sac_common
+
+        o = sac_common.normalize(torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1), self.stats)
+        mean, log_std = self.actor(o)
+        x = mean[0].double().numpy() + log_std[0].exp().double().numpy() * self.rng.standard_normal(mean.shape[-1])
+        return np.tanh(x)
+
+
+def check(path: str, n_states: int, horizons, eps: float, seed: int, continuation: str = "mean") -> dict:
     import envs
     import sac_common
 
@@ -166,8 +193,9 @@ def check(path: str, n_states: int, horizons, eps: float, seed: int) -> dict:
                 obs, _ = env.reset()
         state, act = envs.env_state(env), policy(obs)
         g_r, g_e = critic_grads(mod, args, agent, stats, scale, obs, act)
-        fd_r, fd_e = finite_differences(env, state, act, policy, eps, horizons, args.gamma)
-        fd_r2, fd_e2 = finite_differences(env, state, act, policy, eps / 2, horizons, args.gamma)
+        cont = policy if continuation == "mean" else SampledContinuation(agent.actor, stats, seed + 7919 * k)
+        fd_r, fd_e = finite_differences(env, state, act, cont, eps, horizons, args.gamma)
+        fd_r2, fd_e2 = finite_differences(env, state, act, cont, eps / 2, horizons, args.gamma)
         env = envs.restore_env(env, state)
         u_r = g_r / max(np.linalg.norm(g_r), 1e-300)
         u_e = -(g_e - (g_e @ u_r) * u_r)
@@ -180,7 +208,8 @@ def check(path: str, n_states: int, horizons, eps: float, seed: int) -> dict:
                          "cost": cos(u_e, d_r), "energy_gain": -cos(u_e, d_e),
                          "vec": (g_r, g_e, d_r, d_e, u_e)})
     env.close()
-    return {"path": path, "env": args.env, "step": step, "horizons": list(horizons), "rows": rows}
+    return {"path": path, "env": args.env, "step": step, "horizons": list(horizons), "rows": rows,
+            "continuation": continuation}
 
 
 def q(vals) -> str:
@@ -202,12 +231,13 @@ def pooled(rows, i: int, j: int) -> float:
     return cos(np.concatenate([v[i] for v in ok]), np.concatenate([v[j] for v in ok])) if ok else float("nan")
 
 
-def table(results: list[dict], eps: float) -> str:
+def table(results: list[dict], eps: float, continuation: str = "mean") -> str:
     head = ("| run | env | step | H | states | cos(∇Q_r, d_r) | cos(∇Q_e, d_e) | ‖∇Q_r‖/‖d_r‖ | ‖∇Q_e‖/‖d_e‖ "
             "| FD floor r | FD floor e | return along the energy direction | energy along the energy direction "
             "| pooled: cos(∇Q_r, d_r) | cos(∇Q_e, d_e) | return along the energy direction |")
     lines = [f"Critic action-gradients against finite differences of H-step discounted rollouts "
-             f"(eps {eps}, deterministic continuation); medians over states [25 %, 75 %].", "", head,
+             f"(eps {eps}, {'deterministic' if continuation == 'mean' else 'stochastic'} continuation); "
+             "medians over states [25 %, 75 %].", "", head,
              "|" + " --- |" * 16]
     for r in results:
         for h in r["horizons"]:
@@ -227,13 +257,16 @@ def main(argv=None) -> None:
     p.add_argument("--horizons", type=int, nargs="+", default=[1, 10, 30, 100],
                    help="steps of each branch's discounted sums (one rollout of the longest gives all)")
     p.add_argument("--eps", type=float, default=0.05, help="action perturbation of the finite differences")
+    p.add_argument("--continuation", choices=("mean", "sample"), default="mean",
+                   help="how the policy continues after the perturbed action: deterministic, or sampled "
+                        "with the same noise on every branch of a state")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="also write the markdown table here")
     a = p.parse_args(argv)
     if a.states < 1 or not all(1 <= h <= 800 for h in a.horizons) or not 0 < a.eps <= 0.5:
         fail("need --states >= 1, every --horizons in 1..800 (the state is drawn in a 1000-step episode), 0 < --eps <= 0.5")
     torch.set_num_threads(1)
-    md = table([check(r, a.states, a.horizons, a.eps, a.seed) for r in a.runs], a.eps)
+    md = table([check(r, a.states, a.horizons, a.eps, a.seed, a.continuation) for r in a.runs], a.eps, a.continuation)
     print(md)
     if a.out:
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)

@@ -394,6 +394,20 @@ def test_critic_gradient_check_end_to_end_and_its_errors(tmp_path):
     assert row["ratio_e"] > 0 and (np.isnan(row["ratio_r"]) or row["ratio_r"] > 0)
     md = cgc.table([res], 0.05)
     assert "| cheetah-run | 1234 | 1 | 1 |" in md and "| cheetah-run | 1234 | 3 | 1 |" in md and md.count("\n| ") == 4 and md.splitlines()[2].count("|") == 17 == md.splitlines()[-1].count("|")
+    # the stochastic continuation: common random numbers, so one step's motor energy is still exact
+    sampled = cgc.check(str(path), n_states=1, horizons=[1, 3], eps=0.05, seed=0, continuation="sample")
+    assert sampled["rows"][0]["cos_e"] == pytest.approx(row["cos_e"])  # H 1: the continuation plays no part
+    assert "stochastic continuation" in cgc.table([sampled], 0.05, "sample")
+    import envs
+
+    env = envs.make_env("cheetah-run", seed=0)
+    env.reset(seed=0)
+    state, cont = envs.env_state(env), cgc.SampledContinuation(agent.actor, None, seed=3)
+    a0 = np.zeros(6)
+    first = np.stack(cgc.branch(env, state, a0, cont, [20], 0.99))
+    assert np.array_equal(np.stack(cgc.branch(env, state, a0, cont, [20], 0.99)), first)  # reset: the same noise
+    cont.seed = 4
+    assert not np.array_equal(np.stack(cgc.branch(env, state, a0, cont, [20], 0.99)), first)
     p = sh([PY, REPO / "scripts" / "critic_gradient_check.py", tmp_path / "nothing"], check=False)
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "no checkpoint at" in p.stderr
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
