@@ -53,36 +53,31 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def fail(msg: str) -> None:
-    sys.exit(f"critic_gradient_check.py: error: {msg}")
+SAC_SCRIPTS = ("sac_pegrad", "sac_lambda", "sac_pcgrad")
 
 
 def load(path: str):
-    """(module, args, learner, obs_stats, energy_scale) of a checkpoint file or run dir."""
+    """(module, args, learner, obs_stats, energy_scale, step, deterministic policy) of a run dir or
+    checkpoint file, read as a resume reads it (run_harness: one-line errors, today's Args)."""
+    import run_harness
     import sac_common
 
-    p = Path(path)
-    if p.is_dir():
-        p = p / "checkpoints" / "last.pt"
-    if not p.is_file():
-        fail(f"no checkpoint at {p} (give a run dir with checkpoints/last.pt, or a .pt file)")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 -- any unreadable file gets the same one-line error
-        fail(f"cannot read {p}: {type(e).__name__}: {e}")
-    script = ckpt.get("script")
-    if script not in ("sac_pegrad", "sac_lambda", "sac_pcgrad"):
-        fail(f"{p} was written by {script!r}; this check reads SAC checkpoints (sac_pegrad, sac_lambda, sac_pcgrad)")
+    ckpt = run_harness.load_checkpoint(path)
+    script = ckpt.get("script") if isinstance(ckpt, dict) else None
+    if script not in SAC_SCRIPTS:
+        run_harness.fail(f"{path} was written by {script!r}; this check reads SAC checkpoints ({', '.join(SAC_SCRIPTS)})")
+    run_harness.check_full(ckpt, path, script)  # the critics are in full checkpoints only
     mod = importlib.import_module(script)
-    fields = {f.name for f in mod.Args.__dataclass_fields__.values()}
-    args = mod.Args(**{k: v for k, v in ckpt["args"].items() if k in fields})
+    args = mod.Args(**run_harness._stored_args(mod.Args, ckpt["args"]))
     args.cuda = False
     agent = mod.Learner(args, ckpt["obs_dim"], ckpt["act_dim"], "cpu")
     agent.load_state_dict(ckpt)
     norm = sac_common.ObsNormalizer(ckpt["obs_dim"])
     norm.load_state_dict(ckpt["obs_rms"])
     scale = float(ckpt.get("energy_scale") or 1.0)
-    return mod, args, agent, norm.torch_stats(), scale, int(ckpt.get("global_step", 0))
+    act = mod.load_policy(ckpt)
+    policy = lambda obs: act(obs)[0].astype(np.float64)  # noqa: E731  (one observation -> one action)
+    return mod, args, agent, norm.torch_stats(), scale, int(ckpt.get("global_step", 0)), policy
 
 
 def critic_grads(mod, args, agent, stats, scale, obs, act):
@@ -93,8 +88,8 @@ def critic_grads(mod, args, agent, stats, scale, obs, act):
     a = torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
     q = agent.qf(o, a)[:, 0]
     q_r = torch.minimum(q[0], q[1])
-    how = getattr(args, "energy_twin", "max")
-    q_e = scale * (torch.maximum(q[2], q[3]) if how == "max" else 0.5 * (q[2] + q[3]))
+    twin = getattr(mod, "energy_twin_value", None)  # sac_pegrad's --energy-twin; the baselines take the max
+    q_e = scale * (twin(q[2], q[3], args.energy_twin) if twin else torch.maximum(q[2], q[3]))
     g_r = torch.autograd.grad(q_r, a, retain_graph=True)[0][0]
     g_e = torch.autograd.grad(q_e, a)[0][0]
     return g_r.double().numpy(), g_e.double().numpy()
@@ -175,14 +170,9 @@ def check(path: str, n_states: int, horizons, eps: float, seed: int, continuatio
     import envs
     import sac_common
 
-    mod, args, agent, stats, scale, step = load(path)
+    mod, args, agent, stats, scale, step, policy = load(path)
     env = sac_common.make_env(args, seed=seed)
     rng = np.random.default_rng(seed)
-
-    @torch.no_grad()
-    def policy(obs):
-        o = sac_common.normalize(torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1), stats)
-        return agent.actor.act(o)[0].numpy().astype(np.float64)
 
     rows = []
     for k in range(n_states):
@@ -264,7 +254,7 @@ def main(argv=None) -> None:
     p.add_argument("--out", help="also write the markdown table here")
     a = p.parse_args(argv)
     if a.states < 1 or not all(1 <= h <= 800 for h in a.horizons) or not 0 < a.eps <= 0.5:
-        fail("need --states >= 1, every --horizons in 1..800 (the state is drawn in a 1000-step episode), 0 < --eps <= 0.5")
+        p.error("need --states >= 1, every --horizons in 1..800 (the state is drawn in a 1000-step episode), 0 < --eps <= 0.5")
     torch.set_num_threads(1)
     md = table([check(r, a.states, a.horizons, a.eps, a.seed, a.continuation) for r in a.runs], a.eps, a.continuation)
     print(md)
