@@ -37,6 +37,16 @@ error; ``--continuation sample`` follows the stochastic policy instead, with the
 sequence on every branch of a state (common random numbers), so the branches differ only by
 the perturbed first action and where it leads. Actions are clipped to [-1, 1]; a
 coordinate at the bound gets a one-sided difference.
+
+``--refit K``: would an ensemble of task critics point better? K fresh task critics (the run's
+architecture, new random initialisations) are fitted by TD on the checkpoint's replay buffer for
+its saved policy and entropy coefficient (policy evaluation: ``--refit-steps`` Adam steps, the
+target's value the min of two members drawn at random per minibatch, as REDQ's), and the same
+states get ``cos(grad Q, d_r)`` for the mean of the K members, for the min of two of them (a twin
+fitted as long, the control), and per member (median over the K); the saved twin's and the refit's
+values at the states (medians) show whether the refit reached the saved critic's scale. If the
+ensemble's errors are independent, its mean points better than a twin; if they are shared (the
+same data and targets), it does not.
 """
 from __future__ import annotations
 
@@ -93,6 +103,88 @@ def critic_grads(mod, args, agent, stats, scale, obs, act):
     g_r = torch.autograd.grad(q_r, a, retain_graph=True)[0][0]
     g_e = torch.autograd.grad(q_e, a)[0][0]
     return g_r.double().numpy(), g_e.double().numpy()
+
+
+def refit_task_critics(mod, args, agent, stats, buffer: dict, k: int, steps: int, seed: int, batch: int = 256):
+    """``k`` fresh task critics (``mod``'s Encoder and EnsembleLinear, the run's sizes) fitted by TD on
+    the replay buffer ``buffer`` (a checkpoint's, per key) for the saved actor and alpha; returns the
+    ensemble, ``(obs_normalised, act) -> (k, B)``. The target's value: the min of two distinct members
+    of the Polyak-averaged target ensemble, drawn per minibatch, minus alpha log pi (SAC's soft value)."""
+    import copy
+
+    from torch import nn
+
+    import sac_common
+
+    class Ensemble(nn.Module):
+        def __init__(self):
+            super().__init__()
+            obs_dim, act_dim = buffer["obs"].shape[1], buffer["act"].shape[1]
+            self.enc = mod.Encoder(k, obs_dim + act_dim, args.hidden_dim, args.critic_blocks, args.arch)
+            self.head = mod.EnsembleLinear(k, args.hidden_dim, 1, "orthogonal")
+
+        def forward(self, obs, act):
+            x = torch.cat([obs, act], -1).unsqueeze(0).expand(k, -1, -1)
+            return self.head(self.enc(x)).squeeze(-1)
+
+    torch.manual_seed(seed)
+    qf = Ensemble()
+    target = copy.deepcopy(qf).requires_grad_(False)
+    opt = torch.optim.Adam(qf.parameters(), lr=args.q_lr)
+    alpha = float(agent.alpha_t)
+    cols = {c: torch.as_tensor(buffer[c], dtype=torch.float32) for c in ("obs", "next_obs", "act", "rew", "term")}
+    n_obs_all = sac_common.normalize(cols["obs"], stats)
+    n_next_all = sac_common.normalize(cols["next_obs"], stats)
+    size, gen = cols["obs"].shape[0], torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(size, (batch,), generator=gen)
+        pair = torch.randperm(k, generator=gen)[:2]
+        o, o2, a = n_obs_all[idx], n_next_all[idx], cols["act"][idx]
+        with torch.no_grad():
+            a2, logp2 = agent.actor.sample(o2)
+            v = target(o2, a2)[pair].min(0).values - alpha * logp2
+            y = cols["rew"][idx].reshape(-1) + args.gamma * (1.0 - cols["term"][idx].reshape(-1)) * v
+        loss = ((qf(o, a) - y) ** 2).mean(1).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            for p, pt in zip(qf.parameters(), target.parameters()):
+                pt.lerp_(p, args.tau)
+    return qf.requires_grad_(False)
+
+
+def refit_grads(qf, stats, obs, act):
+    """grad_a of each of the refit members at (obs, act): (k, act_dim), and the members' mean value."""
+    import sac_common
+
+    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
+    a = torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
+    with torch.enable_grad():
+        q = qf(o, a)[:, 0]
+        g = torch.stack([torch.autograd.grad(q[i], a, retain_graph=True)[0][0] for i in range(q.shape[0])])
+    return g.double().numpy(), float(q.detach().mean())
+
+
+@torch.no_grad()
+def saved_task_value(agent, stats, obs, act) -> float:
+    """The checkpoint's task twin's min at (obs, act) (the refit's values are read against it)."""
+    import sac_common
+
+    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
+    q = agent.qf(o, torch.as_tensor(act, dtype=torch.float32).reshape(1, -1))[:, 0]
+    return float(torch.minimum(q[0], q[1]))
+
+
+def twin_min_grad(qf, stats, obs, act):
+    """grad_a of min(Q_0, Q_1) of the refit members at (obs, act), as SAC's actor reads a twin."""
+    import sac_common
+
+    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
+    a = torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
+    with torch.enable_grad():
+        q = qf(o, a)[:2, 0].min()
+        return torch.autograd.grad(q, a)[0][0].double().numpy()
 
 
 def branch(env, state, first_action, policy, horizons, gamma: float):
@@ -166,11 +258,20 @@ class SampledContinuation:
         return np.tanh(x)
 
 
-def check(path: str, n_states: int, horizons, eps: float, seed: int, continuation: str = "mean") -> dict:
+def check(path: str, n_states: int, horizons, eps: float, seed: int, continuation: str = "mean",
+          refit: int = 0, refit_steps: int = 50_000) -> dict:
     import envs
+    import run_harness
     import sac_common
 
     mod, args, agent, stats, scale, step, policy = load(path)
+    ens = None
+    if refit:
+        ckpt = run_harness.load_checkpoint(path)
+        if not ckpt.get("buffer"):
+            run_harness.fail(f"{path} holds no replay buffer (written with --no-checkpoint-buffer); --refit fits on it")
+        ens = refit_task_critics(mod, args, agent, stats, ckpt["buffer"], refit, refit_steps, seed)
+        del ckpt
     env = sac_common.make_env(args, seed=seed)
     rng = np.random.default_rng(seed)
 
@@ -183,6 +284,7 @@ def check(path: str, n_states: int, horizons, eps: float, seed: int, continuatio
                 obs, _ = env.reset()
         state, act = envs.env_state(env), policy(obs)
         g_r, g_e = critic_grads(mod, args, agent, stats, scale, obs, act)
+        q_saved = saved_task_value(agent, stats, obs, act) if ens is not None else None
         cont = policy if continuation == "mean" else SampledContinuation(agent.actor, stats, seed + 7919 * k)
         fd_r, fd_e = finite_differences(env, state, act, cont, eps, horizons, args.gamma)
         fd_r2, fd_e2 = finite_differences(env, state, act, cont, eps / 2, horizons, args.gamma)
@@ -190,16 +292,23 @@ def check(path: str, n_states: int, horizons, eps: float, seed: int, continuatio
         u_r = g_r / max(np.linalg.norm(g_r), 1e-300)
         u_e = -(g_e - (g_e @ u_r) * u_r)
         u_e /= max(np.linalg.norm(u_e), 1e-300)
+        g_k, q_k = refit_grads(ens, stats, obs, act) if ens is not None else (None, None)
         for i, h in enumerate(horizons):
             d_r, d_e = fd_r[i], fd_e[i]
-            rows.append({"horizon": h, "cos_r": cos(g_r, d_r), "cos_e": cos(g_e, d_e),
-                         "ratio_r": ratio(g_r, d_r), "ratio_e": ratio(g_e, d_e),
-                         "floor_r": cos(d_r, fd_r2[i]), "floor_e": cos(d_e, fd_e2[i]),
-                         "cost": cos(u_e, d_r), "energy_gain": -cos(u_e, d_e),
-                         "vec": (g_r, g_e, d_r, d_e, u_e)})
+            row = {"horizon": h, "cos_r": cos(g_r, d_r), "cos_e": cos(g_e, d_e),
+                   "ratio_r": ratio(g_r, d_r), "ratio_e": ratio(g_e, d_e),
+                   "floor_r": cos(d_r, fd_r2[i]), "floor_e": cos(d_e, fd_e2[i]),
+                   "cost": cos(u_e, d_r), "energy_gain": -cos(u_e, d_e),
+                   "vec": (g_r, g_e, d_r, d_e, u_e)}
+            if g_k is not None:  # the refit ensemble: its mean, a twin (min of members 0, 1) and each member
+                twin = twin_min_grad(ens, stats, obs, act)
+                row.update(refit_mean=cos(g_k.mean(0), d_r), refit_twin=cos(twin, d_r), refit_q=q_k, saved_q=q_saved,
+                           refit_member=float(np.median([cos(g, d_r) for g in g_k])),
+                           refit_vec=(g_k.mean(0), twin, d_r))
+            rows.append(row)
     env.close()
     return {"path": path, "env": args.env, "step": step, "horizons": list(horizons), "rows": rows,
-            "continuation": continuation}
+            "continuation": continuation, "refit": (refit, refit_steps) if refit else None}
 
 
 def q(vals) -> str:
@@ -237,6 +346,22 @@ def table(results: list[dict], eps: float, continuation: str = "mean") -> str:
                          f"| {q(col('cos_e'))} | {q(col('ratio_r'))} | {q(col('ratio_e'))} | {q(col('floor_r'))} "
                          f"| {q(col('floor_e'))} | {q(col('cost'))} | {q(col('energy_gain'))} "
                          f"| {f2(pooled(rs, 0, 2))} | {f2(pooled(rs, 1, 3))} | {f2(pooled(rs, 4, 2))} |")
+    refits = [r for r in results if r.get("refit")]
+    if refits:
+        lines += ["", "Refit task critics (`--refit`): K fresh members fitted on the checkpoint's buffer for its policy; "
+                  "cos(∇Q, d_r), medians over states [25 %, 75 %], and pooled.", "",
+                  "| run | env | H | K, steps | Q_r: saved twin, refit mean | saved twin | refit twin (min of 2) | refit mean of K "
+                  "| refit member (median of K) | pooled: saved twin | refit twin | refit mean |", "|" + " --- |" * 12]
+        for r in refits:
+            for h in r["horizons"]:
+                rs = [x for x in r["rows"] if x["horizon"] == h]
+                col = lambda k: [x[k] for x in rs]  # noqa: E731, B023
+                pool = lambda i: f2(cos(np.concatenate([x["refit_vec"][i] for x in rs]),  # noqa: E731, B023
+                                        np.concatenate([x["refit_vec"][2] for x in rs])))
+                vals = f"{np.median(col('saved_q')):.1f}, {np.median(col('refit_q')):.1f}"
+                lines.append(f"| {r['path']} | {r['env']} | {h} | {r['refit'][0]}, {r['refit'][1]} | {vals} | {q(col('cos_r'))} "
+                             f"| {q(col('refit_twin'))} | {q(col('refit_mean'))} | {q(col('refit_member'))} "
+                             f"| {f2(pooled(rs, 0, 2))} | {pool(1)} | {pool(0)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -250,13 +375,20 @@ def main(argv=None) -> None:
     p.add_argument("--continuation", choices=("mean", "sample"), default="mean",
                    help="how the policy continues after the perturbed action: deterministic, or sampled "
                         "with the same noise on every branch of a state")
+    p.add_argument("--refit", type=int, default=0, metavar="K",
+                   help="also fit K >= 2 fresh task critics on the checkpoint's replay buffer and compare their "
+                        "mean's and a twin's gradients (0: no)")
+    p.add_argument("--refit-steps", type=int, default=50_000, help="TD steps of the refit")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="also write the markdown table here")
     a = p.parse_args(argv)
     if a.states < 1 or not all(1 <= h <= 800 for h in a.horizons) or not 0 < a.eps <= 0.5:
         p.error("need --states >= 1, every --horizons in 1..800 (the state is drawn in a 1000-step episode), 0 < --eps <= 0.5")
+    if a.refit == 1 or a.refit < 0 or a.refit_steps < 1:
+        p.error("need --refit 0 (no refit) or K >= 2 (a twin is two of them), and --refit-steps >= 1")
     torch.set_num_threads(1)
-    md = table([check(r, a.states, a.horizons, a.eps, a.seed, a.continuation) for r in a.runs], a.eps, a.continuation)
+    md = table([check(r, a.states, a.horizons, a.eps, a.seed, a.continuation, a.refit, a.refit_steps) for r in a.runs],
+               a.eps, a.continuation)
     print(md)
     if a.out:
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)

@@ -413,3 +413,50 @@ def test_critic_gradient_check_end_to_end_and_its_errors(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     p = sh([PY, REPO / "scripts" / "critic_gradient_check.py", tmp_path / "bad.pt"], check=False)
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "cannot read" in p.stderr
+
+
+def test_critic_gradient_check_refit_fits_a_known_q_and_reads_its_gradients(tmp_path):
+    """--refit on a buffer whose every transition terminates with reward a . w: the TD target is the
+    reward itself, so each fitted member is Q(s, a) = a . w and its action-gradient is w (the mean's
+    and the twin's too); the members start from different initialisations. A checkpoint without a
+    replay buffer, or --refit 1: one-line errors."""
+    import dataclasses
+
+    import sac_common
+    import sac_pegrad
+
+    torch.manual_seed(0)
+    args = sac_pegrad.Args(env="cheetah-run", arch="mlp", hidden_dim=32, cuda=False)
+    agent = sac_pegrad.Learner(args, 17, 6, "cpu")
+    rng = np.random.default_rng(0)
+    n, w = 2000, np.array([0.5, -0.4, 0.3, 0.0, 0.2, -0.6])
+    obs, act = rng.standard_normal((n, 17)).astype(np.float32), rng.uniform(-1, 1, (n, 6)).astype(np.float32)
+    buf = {"obs": obs, "next_obs": obs, "act": act, "rew": act @ w, "energy": np.zeros(n), "term": np.ones(n)}
+    ens = cgc.refit_task_critics(sac_pegrad, args, agent, None, buf, k=3, steps=1500, seed=0)
+    assert not torch.equal(ens.enc.net[0].weight[0], ens.enc.net[0].weight[1])
+    with torch.no_grad():  # the value, not only its slope: a target that bootstrapped past term would add gamma V(s')
+        q = ens(torch.as_tensor(obs[:200]), torch.as_tensor(act[:200]))
+    assert q.shape == (3, 200) and float((q - torch.as_tensor(act[:200] @ w, dtype=torch.float32)).abs().mean()) < 0.05
+    for s in range(5):
+        g, q_mean = cgc.refit_grads(ens, None, obs[s], act[s])
+        assert g.shape == (3, 6) and q_mean == pytest.approx(float(act[s] @ w), abs=0.1)
+        assert all(cgc.cos(x, w) > 0.95 for x in g) and cgc.cos(g.mean(0), w) > 0.97
+        assert cgc.cos(cgc.twin_min_grad(ens, None, obs[s], act[s]), w) > 0.95
+    # a checkpoint without its buffer
+    ck = {**agent.state_dict(), "script": "sac_pegrad", "args": dataclasses.asdict(args), "obs_dim": 17, "act_dim": 6,
+          "obs_rms": sac_common.ObsNormalizer(17).state_dict(), "energy_scale": 1.0, "global_step": 10}
+    torch.save(ck, tmp_path / "last.pt")
+    p = sh([PY, REPO / "scripts" / "critic_gradient_check.py", tmp_path / "last.pt", "--states", "1", "--horizons", "1",
+            "--refit", "2"], check=False)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "no replay buffer" in p.stderr
+    p = sh([PY, REPO / "scripts" / "critic_gradient_check.py", tmp_path / "last.pt", "--refit", "1"], check=False)
+    assert p.returncode != 0 and "K >= 2" in p.stderr
+    # with the buffer: the refit table
+    ck["buffer"] = {"pos": n, "size": n, **{k: torch.as_tensor(v, dtype=torch.float32).reshape(n, -1) for k, v in buf.items()}}
+    torch.save(ck, tmp_path / "last.pt")
+    res = cgc.check(str(tmp_path / "last.pt"), n_states=1, horizons=[1], eps=0.05, seed=0, refit=2, refit_steps=20)
+    row = res["rows"][0]
+    assert all(np.isnan(row[k]) or -1 <= row[k] <= 1 for k in ("refit_mean", "refit_twin", "refit_member"))
+    assert np.isfinite(row["refit_q"]) and np.isfinite(row["saved_q"])
+    md = cgc.table([res], 0.05)
+    assert "Refit task critics" in md and "| cheetah-run | 1 | 2, 20 |" in md and md.splitlines()[-1].count("|") == 13
