@@ -67,8 +67,9 @@ SAC_SCRIPTS = ("sac_pegrad", "sac_lambda", "sac_pcgrad")
 
 
 def load(path: str):
-    """(module, args, learner, obs_stats, energy_scale, step, deterministic policy) of a run dir or
-    checkpoint file, read as a resume reads it (run_harness: one-line errors, today's Args)."""
+    """(module, args, learner, obs_stats, energy_scale, step, deterministic policy, replay buffer or
+    None) of a run dir or checkpoint file, read as a resume reads it (run_harness: one-line errors,
+    today's Args)."""
     import run_harness
     import sac_common
 
@@ -87,15 +88,21 @@ def load(path: str):
     scale = float(ckpt.get("energy_scale") or 1.0)
     act = mod.load_policy(ckpt)
     policy = lambda obs: act(obs)[0].astype(np.float64)  # noqa: E731  (one observation -> one action)
-    return mod, args, agent, norm.torch_stats(), scale, int(ckpt.get("global_step", 0)), policy
+    return mod, args, agent, norm.torch_stats(), scale, int(ckpt.get("global_step", 0)), policy, ckpt.get("buffer")
+
+
+def one_input(stats, obs, act):
+    """One state and action as the critics read them: the normalised observation (1, obs_dim) and
+    the action (1, act_dim), a leaf that takes a gradient."""
+    import sac_common
+
+    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
+    return o, torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
 
 
 def critic_grads(mod, args, agent, stats, scale, obs, act):
     """grad_a of Q_r (twin min) and Q_e (the run's twin combination, env units) at (obs, act)."""
-    import sac_common
-
-    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
-    a = torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
+    o, a = one_input(stats, obs, act)
     q = agent.qf(o, a)[:, 0]
     q_r = torch.minimum(q[0], q[1])
     twin = getattr(mod, "energy_twin_value", None)  # sac_pegrad's --energy-twin; the baselines take the max
@@ -156,10 +163,7 @@ def refit_task_critics(mod, args, agent, stats, buffer: dict, k: int, steps: int
 
 def refit_grads(qf, stats, obs, act):
     """grad_a of each of the refit members at (obs, act): (k, act_dim), and the members' mean value."""
-    import sac_common
-
-    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
-    a = torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
+    o, a = one_input(stats, obs, act)
     with torch.enable_grad():
         q = qf(o, a)[:, 0]
         g = torch.stack([torch.autograd.grad(q[i], a, retain_graph=True)[0][0] for i in range(q.shape[0])])
@@ -169,19 +173,13 @@ def refit_grads(qf, stats, obs, act):
 @torch.no_grad()
 def saved_task_value(agent, stats, obs, act) -> float:
     """The checkpoint's task twin's min at (obs, act) (the refit's values are read against it)."""
-    import sac_common
-
-    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
-    q = agent.qf(o, torch.as_tensor(act, dtype=torch.float32).reshape(1, -1))[:, 0]
+    q = agent.qf(*one_input(stats, obs, act))[:, 0]
     return float(torch.minimum(q[0], q[1]))
 
 
 def twin_min_grad(qf, stats, obs, act):
     """grad_a of min(Q_0, Q_1) of the refit members at (obs, act), as SAC's actor reads a twin."""
-    import sac_common
-
-    o = sac_common.normalize(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), stats)
-    a = torch.as_tensor(act, dtype=torch.float32).reshape(1, -1).requires_grad_(True)
+    o, a = one_input(stats, obs, act)
     with torch.enable_grad():
         q = qf(o, a)[:2, 0].min()
         return torch.autograd.grad(q, a)[0][0].double().numpy()
@@ -264,14 +262,13 @@ def check(path: str, n_states: int, horizons, eps: float, seed: int, continuatio
     import run_harness
     import sac_common
 
-    mod, args, agent, stats, scale, step, policy = load(path)
+    mod, args, agent, stats, scale, step, policy, buffer = load(path)
     ens = None
     if refit:
-        ckpt = run_harness.load_checkpoint(path)
-        if not ckpt.get("buffer"):
+        if not buffer:
             run_harness.fail(f"{path} holds no replay buffer (written with --no-checkpoint-buffer); --refit fits on it")
-        ens = refit_task_critics(mod, args, agent, stats, ckpt["buffer"], refit, refit_steps, seed)
-        del ckpt
+        ens = refit_task_critics(mod, args, agent, stats, buffer, refit, refit_steps, seed)
+    del buffer
     env = sac_common.make_env(args, seed=seed)
     rng = np.random.default_rng(seed)
 
