@@ -133,6 +133,12 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     predicts the energy of the deterministic policy that evaluation runs"""
     energy_warmup: int = 0
     """ramp the projected energy step in linearly over this many actor updates (0: full size from the first)"""
+    energy_guard: float = 0.0
+    """return guard (0: off): apply the energy step only while the mean return of the last --guard-episodes
+    training episodes is within this fraction of its best so far (e.g. 0.05: at least 0.95x the best);
+    otherwise the actor steps on g_R alone, as Base. A constraint on the measured return, not a weight"""
+    guard_episodes: int = 5
+    """--energy-guard: how many recent training episodes the guarded return is averaged over"""
     projection: Literal["plain", "adam", "step"] = "plain"
     """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm)"""
     step_basis: Literal["ref", "ref+task"] = "ref"
@@ -464,6 +470,7 @@ class Learner:
         self.gr_ema_n = torch.zeros((), device=device)  # its count, for the bias correction
         self.m_energy = torch.zeros_like(self.gr_ema)  # the energy parts' share of Adam's first moment (pegrad/mom_*)
         self.v_energy = torch.zeros_like(self.gr_ema)  # --projection step: g_E's own second moment
+        self.energy_gate = torch.zeros((), device=device)  # --energy-guard: 1 while the energy step may apply
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             adam_init(o)  # Adam's state made up front: the updates change it in place
@@ -588,6 +595,34 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     return d_e.to(g_r.dtype), {k: x.float() for k, x in st.items()}
 
 
+class ReturnGuard:
+    """``--energy-guard tol``: the energy step is applied only while the policy keeps its return.
+
+    After each training episode: ``m`` = the mean return of the last ``episodes`` episodes (once
+    that many have ended), ``best`` = the largest ``m`` so far, and the gate is open iff ``m >=
+    best - tol |best|``. The random warm-up's episodes count, so no energy step comes before the
+    policy is at least as good as uniform random actions. Its state (``state()``) is a plain dict
+    that rides in the checkpoint's run state, so a resumed run keeps its window and its best."""
+
+    def __init__(self, tolerance: float, episodes: int, state: dict | None = None):
+        self.tolerance, self.episodes = tolerance, episodes
+        state = state or {}
+        self.returns = list(state.get("returns", []))[-episodes:]
+        self.best = float(state.get("best", -np.inf))
+        self.open = bool(state.get("open", False))
+
+    def add(self, episodic_return: float) -> bool:
+        self.returns = (self.returns + [float(episodic_return)])[-self.episodes:]
+        if len(self.returns) == self.episodes:
+            m = sum(self.returns) / self.episodes
+            self.best = max(self.best, m)
+            self.open = m >= self.best - self.tolerance * abs(self.best)
+        return self.open
+
+    def state(self) -> dict:
+        return {"returns": list(self.returns), "best": self.best, "open": self.open}
+
+
 def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     """PEGrad: g_R and g_E from one forward pass, projected, handed to Adam; then alpha (--autotune)."""
     args, n_obs = agent.args, normalize(data["obs"], obs_stats)
@@ -599,14 +634,19 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     precond = adam_precond(agent.actor_optimizer, agent.actor_params, g_r) if args.projection == "adam" else None
     ref = task_ref_ema(agent, g_r) if args.task_ref == "ema" else None
     update, st = pegrad_project(g_r, g_e, precond, ref, cap_by_task=args.energy_cap == "task")
+    scale = None  # how much of the energy step is applied: --energy-warmup's ramp times --energy-guard's gate
     if args.energy_warmup:  # the energy step grows in linearly over the first --energy-warmup actor updates
-        ramp = (agent.actor_optimizer.state[agent.actor_params[0]]["step"] / args.energy_warmup).clamp(max=1.0)
-        update, st["energy_ramp"] = g_r + ramp * (update - g_r), ramp
+        scale = st["energy_ramp"] = (agent.actor_optimizer.state[agent.actor_params[0]]["step"] / args.energy_warmup).clamp(max=1.0)
+    if args.energy_guard:  # 0 or 1, set on the host at each episode's end (ReturnGuard)
+        st["energy_gate"] = agent.energy_gate
+        scale = agent.energy_gate if scale is None else scale * agent.energy_gate
+    if scale is not None:
+        update = g_r + scale * (update - g_r)
     v_grad = g_r if args.second_moment == "task" else None  # what Adam's per-coordinate step size comes from
     if args.projection == "step":  # Adam steps on g_R; its step of g_E is projected after it (energy_step)
         ok = all_finite(unflatten(agent.actor_params, g_r))
         g_logp = parts["entropy"] / agent.alpha_t.clamp_min(1e-30) if diagnose else None  # parts: alpha grad E[log pi]
-        d_e, step_st = energy_step(agent, g_r, g_e, ref, ok, st.get("energy_ramp"), g_logp)
+        d_e, step_st = energy_step(agent, g_r, g_e, ref, ok, scale, g_logp)
         st = {k: v for k, v in st.items() if k not in ("norm_ge_perp", "rescaled")} | step_st
         adam_apply(agent.actor_optimizer, agent.actor_params, unflatten(agent.actor_params, g_r), ok)
         with torch.no_grad():
@@ -637,7 +677,10 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
 
 def main(args: Args | run_harness.Cli) -> None:
     args, ckpt = run_harness.resume_args(args, SCRIPT)
-    sac_common.validate(args, ("diag_every", "energy_warmup"))
+    sac_common.validate(args, ("diag_every", "energy_warmup", "energy_guard"))
+    if not (args.energy_guard < 1 and args.guard_episodes >= 1):
+        run_harness.fail(f"need --energy-guard in [0, 1) (a fraction of the best return; got {args.energy_guard}) "
+                         f"and --guard-episodes >= 1 (got {args.guard_episodes})")
     if args.step_basis != "ref" and args.projection != "step":
         run_harness.fail(f"--step-basis {args.step_basis} needs --projection step (it projects Adam's energy step)")
     if args.energy_action == "mean" and args.energy_grad == "mean":
@@ -651,11 +694,13 @@ def main(args: Args | run_harness.Cli) -> None:
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.batch_size)  # memory touched as it fills (CPU)
     rng = np.random.default_rng(args.seed)  # warm-up actions
     run_state = {"global_step": 0, "energy_scale": None, "best_eval": -np.inf, "skipped_updates": 0,
-                 "physics_resets": 0}
+                 "physics_resets": 0, "guard": {}}
     obs, _ = env.reset(seed=args.seed)
     if ckpt is not None:
         env, obs, run_state = sac_common.restore(ckpt, agent, obs_rms, rb, rng, env, run_state)
         agent.energy_scale.fill_(run_state["energy_scale"] or 1.0)
+    guard = ReturnGuard(args.energy_guard, args.guard_episodes, run_state["guard"])
+    agent.energy_gate.fill_(float(guard.open))
     writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
                                   run_state["global_step"], ckpt is not None, device)
     progress = sac_common.make_progress(args, run_state["global_step"], device)
@@ -699,6 +744,10 @@ def main(args: Args | run_harness.Cli) -> None:
         run_state["physics_resets"] += int(bool(info.get("physics_unstable", False)))
         if "episode" in info:
             sac_common.log_episode(writer, progress, info, global_step)
+            if args.energy_guard:
+                agent.energy_gate.fill_(float(guard.add(info["episode"]["r"])))
+                run_state["guard"] = guard.state()
+                writer.add_scalar("charts/guard_best_return", guard.best, global_step)
         rb.add(obs, next_obs, action, reward, info["energy"], float(terminated))
         obs = env.reset()[0] if terminated or truncated else next_obs
 

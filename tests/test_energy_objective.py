@@ -249,6 +249,51 @@ def test_energy_warmup_ramps_the_energy_step_in(monkeypatch):
     assert float((seen[0] - seen[-1]).norm()) > 0
 
 
+def test_return_guard_opens_within_the_tolerance_of_its_best():
+    """ReturnGuard(tol, n): shut until n episodes have ended; then open iff the mean of the last n
+    returns is >= best - tol |best|, best the largest such mean so far (hand-computed)."""
+    g = sac_pegrad.ReturnGuard(0.1, 2)
+    got = [g.add(r) for r in (10, 30, 50, 20, 16, 40)]
+    # means: -, 20, 40, 35, 18, 28; bests: -, 20, 40, 40, 40, 40; thresholds 36 from the third on
+    assert got == [False, True, True, False, False, False]
+    assert g.best == 40 and g.returns == [16, 40]
+    g2 = sac_pegrad.ReturnGuard(0.1, 2, g.state())
+    assert g2.add(42) is True and g2.best == 41  # mean 41, a new best: open
+    assert g2.add(38) is True  # mean 40 >= 41 - 4.1
+    neg = sac_pegrad.ReturnGuard(0.1, 1)
+    assert [neg.add(r) for r in (-100, -105, -115)] == [True, True, False]  # threshold -110: |best| scales it
+    assert sac_pegrad.ReturnGuard(0.0, 1).add(5.0) is True
+
+
+def test_energy_guard_gates_the_energy_step(monkeypatch):
+    """--energy-guard: with the gate shut the actor hands Adam g_R alone (Base's step); open, the
+    projection's full update g_R + g_E_perp. The gate is logged as pegrad/energy_gate."""
+    from tests.test_sac_compile import built
+
+    seen = []
+    real = sac_optim.adam_apply
+
+    def spy(opt, params, grads, ok, v_grads=None):
+        if params is L.actor_params:
+            seen.append(torch.cat([x.reshape(-1) for x in grads]).clone())
+        return real(opt, params, grads, ok, v_grads)
+
+    monkeypatch.setattr(sac_pegrad, "adam_apply", spy)
+    args, L, rb, stats = built(sac_pegrad, "mlp", True, energy_guard=0.05, task_ref="minibatch")
+    for k, gate in enumerate((0.0, 1.0, 0.0)):
+        L.energy_gate.fill_(gate)
+        batch = rb.sample(args.batch_size)
+        torch.manual_seed(10 + k)
+        g_r, g_e, *_ = sac_pegrad.actor_gradients(L.actor, L.qf, sac_common.normalize(batch["obs"], stats),
+                                                  L.alpha_t, L.energy_scale, L.actor_params)
+        full = sac_pegrad.pegrad_project(g_r, g_e, cap_by_task=True)[0]
+        torch.manual_seed(10 + k)
+        out = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
+        assert float(out["pegrad/energy_gate"]) == gate
+        torch.testing.assert_close(seen[-1], full if gate else g_r, rtol=1e-5, atol=1e-7)
+        assert float((full - g_r).norm()) > 1e-3 * float(g_r.norm())
+
+
 def test_second_moment_task_keeps_the_task_step():
     """--second-moment task: Adam's v comes from g_R alone, so after many updates g_R + g_E_perp
     the task step is the one an optimiser fed g_R alone would take; with the default (v from the

@@ -65,7 +65,7 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
     if name == "sac_pegrad" and arch == "mlp" and not autotune:
         extra.update(projection="step", step_basis="ref+task")  # Algorithm 1 on Adam's steps traces too
     if name == "sac_pegrad" and arch == "simba":  # the evaluated-action energy path and the ramp trace too
-        extra.update(energy_action="mean", energy_warmup=3)
+        extra.update(energy_action="mean", energy_warmup=3, energy_guard=0.05)  # the return guard's gate too
     if name == "sac_pegrad" and arch == "simba":  # the task cap and the g_R-only second moment trace too
         extra.update(energy_cap="task", second_moment="task")
     if name == "sac_pcgrad" and arch == "mlp":
