@@ -638,7 +638,7 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     if args.energy_warmup:  # the energy step grows in linearly over the first --energy-warmup actor updates
         scale = st["energy_ramp"] = (agent.actor_optimizer.state[agent.actor_params[0]]["step"] / args.energy_warmup).clamp(max=1.0)
     if args.energy_guard:  # 0 or 1, set on the host at each episode's end (ReturnGuard)
-        st["energy_gate"] = agent.energy_gate
+        st["energy_gate"] = agent.energy_gate.clone()  # (the logs must not alias the live gate)
         scale = agent.energy_gate if scale is None else scale * agent.energy_gate
     if scale is not None:
         update = g_r + scale * (update - g_r)

@@ -220,13 +220,14 @@ def test_energy_action_mean_reads_the_energy_critic_at_the_evaluated_action(ener
     assert float((g_e - out["sample"][0][1]).norm()) > 1e-6 * float(g_e.norm())
 
 
-def test_energy_warmup_ramps_the_energy_step_in(monkeypatch):
-    """--energy-warmup W: the k-th actor update (k = 0, 1, ...) hands Adam g_R + min(1, k / W) g_E_perp,
-    the projection's own update scaled back towards g_R; g_R itself is untouched."""
+def handed_to_adam(monkeypatch, n: int, gates=None, **flags) -> list:
+    """n actor updates of a built Learner (``flags``: its Args); for each, (g_R, the projection's full
+    update g_R + g_E_perp, the flat gradient update_actor handed Adam, its logs). ``gates``:
+    --energy-guard's gate, set before each update."""
     from tests.test_sac_compile import built
 
-    seen = []
-    real = sac_optim.adam_apply
+    args, L, rb, stats = built(sac_pegrad, "mlp", True, task_ref="minibatch", **flags)
+    seen, real = [], sac_optim.adam_apply
 
     def spy(opt, params, grads, ok, v_grads=None):
         if params is L.actor_params:
@@ -234,19 +235,30 @@ def test_energy_warmup_ramps_the_energy_step_in(monkeypatch):
         return real(opt, params, grads, ok, v_grads)
 
     monkeypatch.setattr(sac_pegrad, "adam_apply", spy)
-    args, L, rb, stats = built(sac_pegrad, "mlp", True, energy_warmup=4, task_ref="minibatch")
-    for k in range(6):
+    out = []
+    for k in range(n):
+        if gates is not None:
+            L.energy_gate.fill_(gates[k])
         batch = rb.sample(args.batch_size)
         torch.manual_seed(10 + k)
         g_r, g_e, *_ = sac_pegrad.actor_gradients(L.actor, L.qf, sac_common.normalize(batch["obs"], stats),
                                                   L.alpha_t, L.energy_scale, L.actor_params)
         full = sac_pegrad.pegrad_project(g_r, g_e, cap_by_task=True)[0]
         torch.manual_seed(10 + k)
-        out = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
+        logs = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
+        out.append((g_r, full, seen[-1], logs))
+    return out
+
+
+def test_energy_warmup_ramps_the_energy_step_in(monkeypatch):
+    """--energy-warmup W: the k-th actor update (k = 0, 1, ...) hands Adam g_R + min(1, k / W) g_E_perp,
+    the projection's own update scaled back towards g_R; g_R itself is untouched."""
+    steps = handed_to_adam(monkeypatch, 6, energy_warmup=4)
+    for k, (g_r, full, handed, logs) in enumerate(steps):
         ramp = min(1.0, k / 4)
-        assert float(out["pegrad/energy_ramp"]) == pytest.approx(ramp)
-        torch.testing.assert_close(seen[-1], g_r + ramp * (full - g_r), rtol=1e-5, atol=1e-7)
-    assert float((seen[0] - seen[-1]).norm()) > 0
+        assert float(logs["pegrad/energy_ramp"]) == pytest.approx(ramp)
+        torch.testing.assert_close(handed, g_r + ramp * (full - g_r), rtol=1e-5, atol=1e-7)
+    assert float((steps[0][2] - steps[-1][2]).norm()) > 0
 
 
 def test_return_guard_opens_within_the_tolerance_of_its_best():
@@ -268,29 +280,10 @@ def test_return_guard_opens_within_the_tolerance_of_its_best():
 def test_energy_guard_gates_the_energy_step(monkeypatch):
     """--energy-guard: with the gate shut the actor hands Adam g_R alone (Base's step); open, the
     projection's full update g_R + g_E_perp. The gate is logged as pegrad/energy_gate."""
-    from tests.test_sac_compile import built
-
-    seen = []
-    real = sac_optim.adam_apply
-
-    def spy(opt, params, grads, ok, v_grads=None):
-        if params is L.actor_params:
-            seen.append(torch.cat([x.reshape(-1) for x in grads]).clone())
-        return real(opt, params, grads, ok, v_grads)
-
-    monkeypatch.setattr(sac_pegrad, "adam_apply", spy)
-    args, L, rb, stats = built(sac_pegrad, "mlp", True, energy_guard=0.05, task_ref="minibatch")
-    for k, gate in enumerate((0.0, 1.0, 0.0)):
-        L.energy_gate.fill_(gate)
-        batch = rb.sample(args.batch_size)
-        torch.manual_seed(10 + k)
-        g_r, g_e, *_ = sac_pegrad.actor_gradients(L.actor, L.qf, sac_common.normalize(batch["obs"], stats),
-                                                  L.alpha_t, L.energy_scale, L.actor_params)
-        full = sac_pegrad.pegrad_project(g_r, g_e, cap_by_task=True)[0]
-        torch.manual_seed(10 + k)
-        out = sac_pegrad.update_actor(L, batch, stats, diagnose=False)
-        assert float(out["pegrad/energy_gate"]) == gate
-        torch.testing.assert_close(seen[-1], full if gate else g_r, rtol=1e-5, atol=1e-7)
+    gates = (0.0, 1.0, 0.0)
+    for gate, (g_r, full, handed, logs) in zip(gates, handed_to_adam(monkeypatch, 3, gates, energy_guard=0.05)):
+        assert float(logs["pegrad/energy_gate"]) == gate
+        torch.testing.assert_close(handed, full if gate else g_r, rtol=1e-5, atol=1e-7)
         assert float((full - g_r).norm()) > 1e-3 * float(g_r.norm())
 
 
