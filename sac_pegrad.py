@@ -545,7 +545,7 @@ def task_ref_ema(agent: Learner, g_r: torch.Tensor) -> torch.Tensor:
 
 
 def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch.Tensor | None, ok: torch.Tensor,
-                ramp: torch.Tensor | None, g_logp: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+                scale: torch.Tensor | None, g_logp: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """``--projection step``: Algorithm 1 on the steps Adam takes, not on the gradients it is handed.
 
     Adam steps on g_R alone (its second moment from g_R, as ``--second-moment task``): ``delta_task``.
@@ -582,10 +582,10 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
         d_e = d_e - (q @ d_e) / (q @ q).clamp_min(1e-300) * q
     n_t, n_e = torch.linalg.vector_norm(d_t), torch.linalg.vector_norm(d_e)
     d_e = d_e * (n_t / n_e.clamp_min(1e-300)).clamp(max=1.0)
-    if ramp is not None:
-        d_e = d_e * ramp
+    if scale is not None:  # --energy-warmup's ramp, --energy-guard's gate
+        d_e = d_e * scale
     d_e = torch.where(ok_e, d_e, 0.0)
-    gr, n_applied = g_r.double(), torch.linalg.vector_norm(d_e)  # the energy step as applied (capped, ramped, masked)
+    gr, n_applied = g_r.double(), torch.linalg.vector_norm(d_e)  # the energy step as applied (capped, scaled, masked)
     st = {"rescaled": (n_e > n_t).double(), "mom_dLR_task": gr @ d_t, "mom_dLR_energy": gr @ d_e,
           "mom_energy_share": n_applied / torch.linalg.vector_norm(d_t + d_e).clamp_min(1e-30),
           "cos_task_energy": (d_t @ d_e) / (n_t * n_applied).clamp_min(1e-300)}
@@ -679,9 +679,9 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
 def main(args: Args | run_harness.Cli) -> None:
     args, ckpt = run_harness.resume_args(args, SCRIPT)
     sac_common.validate(args, ("diag_every", "energy_warmup", "energy_guard"))
-    if not (args.energy_guard < 1 and args.guard_episodes >= 1):
-        run_harness.fail(f"need --energy-guard in [0, 1) (a fraction of the best return; got {args.energy_guard}) "
-                         f"and --guard-episodes >= 1 (got {args.guard_episodes})")
+    run_harness.check_ranges(args, at_least_1=("guard_episodes",))
+    if not args.energy_guard < 1:
+        run_harness.fail(f"need --energy-guard in [0, 1) (a fraction of the best return), got {args.energy_guard}")
     if args.step_basis != "ref" and args.projection != "step":
         run_harness.fail(f"--step-basis {args.step_basis} needs --projection step (it projects Adam's energy step)")
     if args.energy_action == "mean" and args.energy_grad == "mean":
