@@ -44,13 +44,15 @@ gpu_unpack_resume
 [ "${DRY_RUN:-0}" = 1 ] || { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || echo "no nvidia-smi"
   "$PYTHON" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())"; } | tee "$OUT_DIR/gpu.txt"
 
-# the methods, with every energy option pinned (as in scripts/sweeps/*.conf); sweep.sh builds each
-# run's command (base = sac_lambda.py --lam 0, with --small-control on h1-*) and, per run, starts it
-# or resumes it from RUN_DIR/checkpoints/last.pt (--exec-list, as a Slurm array task does)
-PAPER="--energy-loss paper --energy-units raw --projection plain --energy-grad sample --task-ref minibatch --second-moment update"
-DEFAULT="--energy-loss paper --energy-units raw --projection plain --energy-grad sample --task-ref ema --energy-cap task --second-moment task"
+# the methods as the paper sweeps define them: Algorithm 1 with every energy option pinned (the
+# pegrad-paper variant of scripts/sweeps/paper_dmc.conf, read from there) and the scripts' default,
+# unpinned (a resumed run keeps the flags its checkpoint stored). sweep.sh builds each run's command
+# (base = sac_lambda.py --lam 0, with --small-control on h1-*) and, per run, starts it or resumes it
+# from RUN_DIR/checkpoints/last.pt (--exec-list, as a Slurm array task does)
+PAPER=$(sed -n 's/^variant = pegrad-paper sac_pegrad.py //p' scripts/sweeps/paper_dmc.conf)
+[ -n "$PAPER" ] || { echo "gpu_pegrad_learning: no pegrad-paper variant in scripts/sweeps/paper_dmc.conf" >&2; exit 2; }
 bash scripts/sweep.sh --list --tasks "${TASKS// /,}" --methods "${METHODS// /,}" --seeds "$SEED" \
-  --root "$OUT_DIR" --python "$PYTHON" --variant "pegrad-paper sac_pegrad.py $PAPER" --variant "pegrad-default sac_pegrad.py $DEFAULT" \
+  --root "$OUT_DIR" --python "$PYTHON" --variant "pegrad-paper sac_pegrad.py $PAPER" --variant "pegrad-default sac_pegrad.py" \
   --total-timesteps "$STEPS" -- --eval-every "$EVAL_EVERY" --eval-episodes "$EVAL_EPISODES" \
   --checkpoint-every "$EVAL_EVERY" --print-every "$EVAL_EVERY" "${FAST[@]}" "${EXTRA[@]}" > "$OUT_DIR/runs.tsv" || exit 2
 RUN_DIRS=()

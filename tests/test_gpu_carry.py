@@ -235,6 +235,25 @@ def test_dry_run_lists_the_stages_in_order_and_a_rerun_skips_what_is_done(script
     assert re.findall(r"^\[gpu_\w+\] (\w+) \(~", p.stdout, re.M) == STAGES[script][1:]
 
 
+def test_learning_script_runs_algorithm_1_pinned_and_the_default_unpinned(tmp_path):
+    """gpu_pegrad_learning.sh's pegrad-paper is Algorithm 1 exactly (every energy flag the paper sweeps
+    pin, read from paper_dmc.conf) and its pegrad-default is the scripts' default (no energy flag)."""
+    import shlex
+
+    import sac_pegrad
+    assert bash("gpu_pegrad_learning.sh", tmp_path, DRY_RUN="1", TASKS="dog-run").returncode == 0
+    cmds = {ln.split("\t")[0].split("/")[-2]: shlex.split(ln.split("\t")[1])
+            for ln in (tmp_path / "out" / "runs.tsv").read_text().splitlines()}
+    assert sorted(cmds) == ["base", "pegrad-default", "pegrad-paper"]
+    paper = cmds["pegrad-paper"]
+    flags = {a[2:].replace("-", "_"): b for a, b in zip(paper, paper[1:]) if a.startswith("--")}
+    assert {k: flags[k] for k in sac_pegrad.Args.FORMER_DEFAULTS} == sac_pegrad.Args.FORMER_DEFAULTS
+    assert (flags["energy_loss"], flags["energy_units"], flags["projection"], flags["energy_grad"]) == (
+        "paper", "raw", "plain", "sample")
+    assert not any(a.startswith("--energy") or a in ("--projection", "--task-ref", "--second-moment")
+                   for a in cmds["pegrad-default"])
+
+
 def test_lib_stages_keep_to_the_budget_record_failures_and_return_files(tmp_path):
     """scripts/gpu/lib.sh alone: a stage that does not fit is not started, one that overruns is
     killed at the deadline, a failure leaves no DONE, and $OUT gets the packed small files."""
