@@ -68,9 +68,10 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """PEGrad-SAC. The energy defaults (--task-ref ema --energy-cap task --second-moment task, the
     paper's loss, units and projection) meet the CPU fidelity target on 3 of its 4 small tasks with
     5 seeds (final evaluation and 60k-100k), more than any other form, with less energy than Base on
-    every task. On locomotion no form meets the target on every task yet; closest on the tuning tasks
-    (cheetah-run, quadruped-walk) comes the default with the return guard --energy-guard 0.05, not yet
-    run on the four small tasks (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
+    every task. On locomotion no form meets the target on every task; closest on the tuning tasks
+    (cheetah-run, quadruped-walk) comes the default with the return guard --energy-guard 0.05, which
+    loses walker-walk's return on one of two seeds and meets the small tasks' target on 2 of 4, so it
+    is not the default (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
     --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
