@@ -141,6 +141,10 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     otherwise the actor steps on g_R alone, as Base. A constraint on the measured return, not a weight"""
     guard_episodes: int = 5
     """--energy-guard: how many recent training episodes the guarded return is averaged over"""
+    guard_plateau: int = 0
+    """--energy-guard: also hold the energy step back while the return still rises (0: off): the gate
+    opens only once the best guarded return has grown by at most --energy-guard's fraction over the last
+    this many episodes, so the learning phase steps as Base does and the energy step comes at the plateau"""
     projection: Literal["plain", "adam", "step"] = "plain"
     """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm)"""
     step_basis: Literal["ref", "ref+task"] = "ref"
@@ -602,15 +606,18 @@ class ReturnGuard:
 
     After each training episode: ``m`` = the mean return of the last ``episodes`` episodes (once
     that many have ended), ``best`` = the largest ``m`` so far, and the gate is open iff ``m >=
-    best - tol |best|``. The random warm-up's episodes count, so no energy step comes before the
-    policy is at least as good as uniform random actions. Its state (``state()``) is a plain dict
-    that rides in the checkpoint's run state, so a resumed run keeps its window and its best."""
+    best - tol |best|``. With ``plateau`` = P > 0 (``--guard-plateau``) it also stays shut while the
+    return still rises: open only if ``best <= best_P + tol |best_P|``, ``best_P`` the best of P
+    episodes earlier (shut until it exists). The random warm-up's episodes count, so no energy step
+    comes before the policy is at least as good as uniform random actions. Its state (``state()``) is
+    a plain dict that rides in the checkpoint's run state, so a resumed run keeps its window and best."""
 
-    def __init__(self, tolerance: float, episodes: int, state: dict | None = None):
-        self.tolerance, self.episodes = tolerance, episodes
+    def __init__(self, tolerance: float, episodes: int, state: dict | None = None, plateau: int = 0):
+        self.tolerance, self.episodes, self.plateau = tolerance, episodes, plateau
         state = state or {}
         self.returns = list(state.get("returns", []))[-episodes:]
         self.best = float(state.get("best", -np.inf))
+        self.bests = list(state.get("bests", []))[-(plateau + 1):] if plateau else []  # best after each of the last P+1
         self.open = bool(state.get("open", False))
 
     def add(self, episodic_return: float) -> bool:
@@ -619,10 +626,15 @@ class ReturnGuard:
             m = sum(self.returns) / self.episodes
             self.best = max(self.best, m)
             self.open = m >= self.best - self.tolerance * abs(self.best)
+            if self.plateau:
+                self.bests = (self.bests + [self.best])[-(self.plateau + 1):]
+                then = self.bests[0]
+                self.open &= len(self.bests) > self.plateau and self.best <= then + self.tolerance * abs(then)
         return self.open
 
     def state(self) -> dict:
-        return {"returns": list(self.returns), "best": self.best, "open": self.open}
+        return {"returns": list(self.returns), "best": self.best, "open": self.open} | (
+            {"bests": list(self.bests)} if self.plateau else {})
 
 
 def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
@@ -680,9 +692,11 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
 def main(args: Args | run_harness.Cli) -> None:
     args, ckpt = run_harness.resume_args(args, SCRIPT)
     sac_common.validate(args, ("diag_every", "energy_warmup", "energy_guard"))
-    run_harness.check_ranges(args, at_least_1=("guard_episodes",))
+    run_harness.check_ranges(args, at_least_1=("guard_episodes",), non_negative=("guard_plateau",))
     if not args.energy_guard < 1:
         run_harness.fail(f"need --energy-guard in [0, 1) (a fraction of the best return), got {args.energy_guard}")
+    if args.guard_plateau and not args.energy_guard:
+        run_harness.fail("--guard-plateau needs the return guard on (--energy-guard > 0, e.g. 0.05)")
     if args.step_basis != "ref" and args.projection != "step":
         run_harness.fail(f"--step-basis {args.step_basis} needs --projection step (it projects Adam's energy step)")
     if args.energy_action == "mean" and args.energy_grad == "mean":
@@ -701,7 +715,7 @@ def main(args: Args | run_harness.Cli) -> None:
     if ckpt is not None:
         env, obs, run_state = sac_common.restore(ckpt, agent, obs_rms, rb, rng, env, run_state)
         agent.energy_scale.fill_(run_state["energy_scale"] or 1.0)
-    guard = ReturnGuard(args.energy_guard, args.guard_episodes, run_state["guard"])
+    guard = ReturnGuard(args.energy_guard, args.guard_episodes, run_state["guard"], args.guard_plateau)
     agent.energy_gate.fill_(float(guard.open))
     writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
                                   run_state["global_step"], ckpt is not None, device)

@@ -277,6 +277,22 @@ def test_return_guard_opens_within_the_tolerance_of_its_best():
     assert sac_pegrad.ReturnGuard(0.0, 1).add(5.0) is True
 
 
+def test_return_guard_plateau_waits_while_the_return_rises():
+    """ReturnGuard(tol, n, plateau=P): also shut while the best mean has grown by more than tol |best_P|
+    over the last P windows (best_P: the best P episodes earlier; shut until it exists). Hand-computed
+    with tol 0.1, n 1, P 2: the same returns open the plain guard on every rise."""
+    rets = (10, 20, 30, 31, 32, 20, 33, 40, 40, 40)
+    plain, g = sac_pegrad.ReturnGuard(0.1, 1), sac_pegrad.ReturnGuard(0.1, 1, plateau=2)
+    got_plain, got = [plain.add(r) for r in rets], [g.add(r) for r in rets]
+    assert got_plain == [True, True, True, True, True, False, True, True, True, True]
+    # bests 10 20 30 31 32 32 33 40 40 40; two earlier: - - 10 20 30 31 32 32 33 40; best <= 1.1 x that:
+    #        -  -  F  F  T  T  T  F  F  T   (and the plain guard's m >= 0.9 best: the 6th is shut)
+    assert got == [False, False, False, False, True, False, True, False, False, True]
+    g2 = sac_pegrad.ReturnGuard(0.1, 1, g.state(), plateau=2)  # a resumed run keeps the bests it compares with
+    assert g2.bests == [40, 40, 40] and g2.add(40) is True and g2.add(48) is False  # 48 > 1.1 x 40
+    assert "bests" not in plain.state()
+
+
 def test_energy_guard_gates_the_energy_step(monkeypatch):
     """--energy-guard: with the gate shut the actor hands Adam g_R alone (Base's step); open, the
     projection's full update g_R + g_E_perp. The gate is logged as pegrad/energy_gate."""

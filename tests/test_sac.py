@@ -255,6 +255,8 @@ def run_cli(*argv):
     (["sac_lambda.py", "--total-timesteps", "many"], "Error parsing --total-timesteps"),
     (["sac_pegrad.py", "--step-basis", "ref+task"], "--step-basis ref+task needs --projection step"),
     (["sac_pegrad.py", "--energy-guard", "1.5"], "need --energy-guard in [0, 1)"),
+    (["sac_pegrad.py", "--guard-plateau", "20"], "--guard-plateau needs the return guard on"),
+    (["sac_pegrad.py", "--energy-guard", "0.05", "--guard-plateau", "-1"], "--guard-plateau must be >= 0"),
 ])
 def test_bad_cli_input_is_one_line(argv, msg):
     p = run_cli(*argv)
@@ -307,16 +309,21 @@ def test_checkpoint_written_before_the_harness_still_resumes(tmp_path):
     assert args.second_moment == "update"
 
 
-def test_energy_guard_run_keeps_its_state(tmp_path):
+@pytest.mark.parametrize("plateau", [0, 1])
+def test_energy_guard_run_keeps_its_state(tmp_path, plateau):
     """--energy-guard in a run: the gate is shut until --guard-episodes episodes have ended (the first
-    ends at step 999, in the random warm-up) and open after (one episode: its mean is its best); the
-    guard's window and best ride in the checkpoint's run state, for a resume."""
-    cfg = {**TINY, "log_every": 20, "energy_guard": 0.05, "guard_episodes": 1, "learning_starts": 900}
+    ends at step 999, in the random warm-up) and open after (one episode: its mean is its best); with
+    --guard-plateau 1 it stays shut, as no best of an episode earlier exists yet. The guard's window
+    and bests ride in the checkpoint's run state, for a resume."""
+    cfg = {**TINY, "log_every": 20, "energy_guard": 0.05, "guard_episodes": 1, "learning_starts": 900,
+           "guard_plateau": plateau}
     sac_pegrad.main(sac_pegrad.Args(**cfg, run_dir=str(tmp_path)))
     s = scalars(tmp_path)
     gate = dict(s["pegrad/energy_gate"])
-    assert {v for st, v in gate.items() if st < 999} == {0.0} and {v for st, v in gate.items() if st > 1000} == {1.0}
+    after = {v for st, v in gate.items() if st > 1000}
+    assert {v for st, v in gate.items() if st < 999} == {0.0} and after == {float(not plateau)}
     first = s["charts/episodic_return"][0][1]
     assert s["charts/guard_best_return"] == [(999, pytest.approx(first))]
     ckpt = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
-    assert ckpt["guard"] == {"returns": [pytest.approx(first)], "best": pytest.approx(first), "open": True}
+    want = {"returns": [pytest.approx(first)], "best": pytest.approx(first), "open": not plateau}
+    assert ckpt["guard"] == (want | {"bests": [pytest.approx(first)]} if plateau else want)
