@@ -71,7 +71,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     every task. On locomotion no form meets the target on every task; closest on the tuning tasks
     (cheetah-run, quadruped-walk) comes the default with the return guard --energy-guard 0.05, which
     loses walker-walk's return on one of two seeds and meets the small tasks' target on 2 of 4, so it
-    is not the default (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
+    is not the default; with --guard-plateau 20 as well it keeps walker-walk's mean return (seeds 1-2)
+    and cheetah-run's but saves less (0.82x Base's energy there) and ends quadruped-walk at 0.69x its
+    final return (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
     --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
