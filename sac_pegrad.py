@@ -73,7 +73,7 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     loses walker-walk's return on one of two seeds and meets the small tasks' target on 2 of 4, so it
     is not the default; with --guard-plateau 20 as well it keeps walker-walk's mean return (seeds 1-2)
     and cheetah-run's but saves less (0.82x Base's energy there), ends quadruped-walk at 0.79x its
-    final return over seeds 1-3 and 5, meets the target on quadruped-run (seed 1), and steps as Base
+    final return over seeds 1-3 and 5, meets the target on quadruped-run (seeds 1-2), and steps as Base
     on the small tasks, whose return rises for most of the run (their target on 1 of 4; docs/cpu_fidelity.md,
     "Locomotion"). Algorithm 1 as written: --task-ref minibatch --energy-cap ref --second-moment update."""
 
