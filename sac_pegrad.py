@@ -68,14 +68,11 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """PEGrad-SAC. The energy defaults (--task-ref ema --energy-cap task --second-moment task, the
     paper's loss, units and projection) meet the CPU fidelity target on 3 of its 4 small tasks with
     5 seeds (final evaluation and 60k-100k), more than any other form, with less energy than Base on
-    every task. On locomotion no form meets the target on every task; closest on the tuning tasks
-    (cheetah-run, quadruped-walk) comes the default with the return guard --energy-guard 0.05, which
-    loses walker-walk's return on one of two seeds and meets the small tasks' target on 2 of 4, so it
-    is not the default; with --guard-plateau 20 as well it keeps walker-walk's mean return (seeds 1-2)
-    and cheetah-run's but saves less (0.82x Base's energy there), ends quadruped-walk at 0.79x its
-    final return over seeds 1-3 and 5, meets the target on quadruped-run (seeds 1-2), and steps as Base
-    on the small tasks, whose return rises for most of the run (their target on 1 of 4; docs/cpu_fidelity.md,
-    "Locomotion"). Algorithm 1 as written: --task-ref minibatch --energy-cap ref --second-moment update."""
+    every task. On locomotion no form meets the target on every task: the default stops the quadruped
+    on quadruped-walk; the return guard (--energy-guard 0.05, with or without --guard-plateau 20) keeps
+    more of the return there, but meets the small tasks' target on fewer of them (2 and 1 of 4), so
+    neither is the default (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
+    --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
     FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref", "second_moment": "update"}
