@@ -145,6 +145,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """--energy-guard: also hold the energy step back while the return still rises (0: off): the gate
     opens only once the best guarded return has grown by at most --energy-guard's fraction over the last
     this many episodes, so the learning phase steps as Base does and the energy step comes at the plateau"""
+    guard_soft: bool = False
+    """--guard-plateau: while the return still rises, apply the share tol |best_P| / (best - best_P) of the
+    energy step (the growth the plateau test tolerates over the growth measured; at most 1) instead of none"""
     projection: Literal["plain", "adam", "step"] = "plain"
     """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm)"""
     step_basis: Literal["ref", "ref+task"] = "ref"
@@ -476,7 +479,7 @@ class Learner:
         self.gr_ema_n = torch.zeros((), device=device)  # its count, for the bias correction
         self.m_energy = torch.zeros_like(self.gr_ema)  # the energy parts' share of Adam's first moment (pegrad/mom_*)
         self.v_energy = torch.zeros_like(self.gr_ema)  # --projection step: g_E's own second moment
-        self.energy_gate = torch.zeros((), device=device)  # --energy-guard: 1 while the energy step may apply
+        self.energy_gate = torch.zeros((), device=device)  # --energy-guard: 1 while the energy step may apply (--guard-soft: its share)
         self.refresh_alpha()
         for o in (self.q_optimizer, self.actor_optimizer, self.a_optimizer):
             adam_init(o)  # Adam's state made up front: the updates change it in place
@@ -608,19 +611,22 @@ class ReturnGuard:
     that many have ended), ``best`` = the largest ``m`` so far, and the gate is open iff ``m >=
     best - tol |best|``. With ``plateau`` = P > 0 (``--guard-plateau``) it also stays shut while the
     return still rises: open only if ``best <= best_P + tol |best_P|``, ``best_P`` the best of P
-    episodes earlier (shut until it exists). The random warm-up's episodes count, so no energy step
+    episodes earlier (shut until it exists); with ``soft`` (``--guard-soft``) the gate is instead the
+    share ``min(1, tol |best_P| / (best - best_P))``, so a slowly rising return lets part of the energy
+    step in. The random warm-up's episodes count, so no energy step
     comes before the policy is at least as good as uniform random actions. Its state (``state()``) is
     a plain dict that rides in the checkpoint's run state, so a resumed run keeps its window and best."""
 
-    def __init__(self, tolerance: float, episodes: int, state: dict | None = None, plateau: int = 0):
-        self.tolerance, self.episodes, self.plateau = tolerance, episodes, plateau
+    def __init__(self, tolerance: float, episodes: int, state: dict | None = None, plateau: int = 0,
+                 soft: bool = False):
+        self.tolerance, self.episodes, self.plateau, self.soft = tolerance, episodes, plateau, soft
         state = state or {}
         self.returns = list(state.get("returns", []))[-episodes:]
         self.best = float(state.get("best", -np.inf))
         self.bests = list(state.get("bests", []))[-(plateau + 1):] if plateau else []  # best after each of the last P+1
-        self.open = bool(state.get("open", False))
+        self.open = state.get("open", False)  # bool; with soft, the share in [0, 1]
 
-    def add(self, episodic_return: float) -> bool:
+    def add(self, episodic_return: float) -> bool | float:
         self.returns = (self.returns + [float(episodic_return)])[-self.episodes:]
         if len(self.returns) == self.episodes:
             m = sum(self.returns) / self.episodes
@@ -628,8 +634,14 @@ class ReturnGuard:
             self.open = m >= self.best - self.tolerance * abs(self.best)
             if self.plateau:
                 self.bests = (self.bests + [self.best])[-(self.plateau + 1):]
-                then = self.bests[0]
-                self.open &= len(self.bests) > self.plateau and self.best <= then + self.tolerance * abs(then)
+                then, allowed = self.bests[0], self.tolerance * abs(self.bests[0])
+                if len(self.bests) <= self.plateau:
+                    self.open = 0.0 if self.soft else False
+                elif self.soft:  # the tolerated growth over the measured one (best >= then: the best only grows)
+                    grown = self.best - then
+                    self.open = float(self.open) * (1.0 if grown <= allowed else allowed / grown)
+                else:
+                    self.open &= self.best <= then + allowed
         return self.open
 
     def state(self) -> dict:
@@ -651,7 +663,7 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
     scale = None  # how much of the energy step is applied: --energy-warmup's ramp times --energy-guard's gate
     if args.energy_warmup:  # the energy step grows in linearly over the first --energy-warmup actor updates
         scale = st["energy_ramp"] = (agent.actor_optimizer.state[agent.actor_params[0]]["step"] / args.energy_warmup).clamp(max=1.0)
-    if args.energy_guard:  # 0 or 1, set on the host at each episode's end (ReturnGuard)
+    if args.energy_guard:  # 0 or 1 (--guard-soft: a share in [0, 1]), set on the host at each episode's end (ReturnGuard)
         st["energy_gate"] = agent.energy_gate.clone()  # (the logs must not alias the live gate)
         scale = agent.energy_gate if scale is None else scale * agent.energy_gate
     if scale is not None:
@@ -697,6 +709,8 @@ def main(args: Args | run_harness.Cli) -> None:
         run_harness.fail(f"need --energy-guard in [0, 1) (a fraction of the best return), got {args.energy_guard}")
     if args.guard_plateau and not args.energy_guard:
         run_harness.fail("--guard-plateau needs the return guard on (--energy-guard > 0, e.g. 0.05)")
+    if args.guard_soft and not args.guard_plateau:
+        run_harness.fail("--guard-soft needs --guard-plateau (e.g. --energy-guard 0.05 --guard-plateau 20)")
     if args.step_basis != "ref" and args.projection != "step":
         run_harness.fail(f"--step-basis {args.step_basis} needs --projection step (it projects Adam's energy step)")
     if args.energy_action == "mean" and args.energy_grad == "mean":
@@ -715,7 +729,7 @@ def main(args: Args | run_harness.Cli) -> None:
     if ckpt is not None:
         env, obs, run_state = sac_common.restore(ckpt, agent, obs_rms, rb, rng, env, run_state)
         agent.energy_scale.fill_(run_state["energy_scale"] or 1.0)
-    guard = ReturnGuard(args.energy_guard, args.guard_episodes, run_state["guard"], args.guard_plateau)
+    guard = ReturnGuard(args.energy_guard, args.guard_episodes, run_state["guard"], args.guard_plateau, args.guard_soft)
     agent.energy_gate.fill_(float(guard.open))
     writer = run_harness.open_run(args, f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}",
                                   run_state["global_step"], ckpt is not None, device)

@@ -293,6 +293,23 @@ def test_return_guard_plateau_waits_while_the_return_rises():
     assert "bests" not in plain.state()
 
 
+def test_return_guard_soft_lets_a_share_in_while_the_return_rises():
+    """ReturnGuard(tol, n, plateau=P, soft=True): where the plateau guard is shut because the best grew
+    by more than tol |best_P|, the gate is the share tol |best_P| / (best - best_P); 1 within the
+    tolerance; 0 until best_P exists and while the return is below the plain guard's threshold.
+    Hand-computed with tol 0.1, n 1, P 2 on the plateau test's returns."""
+    rets = (10, 20, 30, 31, 32, 20, 33, 40, 40, 40)
+    hard, g = sac_pegrad.ReturnGuard(0.1, 1, plateau=2), sac_pegrad.ReturnGuard(0.1, 1, plateau=2, soft=True)
+    got_hard, got = [hard.add(r) for r in rets], [g.add(r) for r in rets]
+    # bests 10 20 30 31 32 32 33 40 40 40, two earlier - - 10 20 30 31 32 32 33 40: growth - - 20 11 2 1 1 8 7 0,
+    # tolerated 1 2 3 3.1 3.2 3.2 3.3 4: share 1/20, 2/11, 1, 1, (shut: 20 < 0.9 x 32), 1, 3.2/8, 3.3/7, 1
+    want = [0.0, 0.0, 1 / 20, 2 / 11, 1.0, 0.0, 1.0, 3.2 / 8, 3.3 / 7, 1.0]
+    assert got == pytest.approx(want)
+    assert [w == 1.0 for w in want] == got_hard  # where it is 1 the plateau guard is open, and only there
+    g2 = sac_pegrad.ReturnGuard(0.1, 1, g.state(), plateau=2, soft=True)  # resumed: the same bests
+    assert g2.add(40) == 1.0 and g2.add(48) == pytest.approx(4 / 8)
+
+
 def test_energy_guard_gates_the_energy_step(monkeypatch):
     """--energy-guard: with the gate shut the actor hands Adam g_R alone (Base's step); open, the
     projection's full update g_R + g_E_perp. The gate is logged as pegrad/energy_gate."""

@@ -257,6 +257,7 @@ def run_cli(*argv):
     (["sac_pegrad.py", "--energy-guard", "1.5"], "need --energy-guard in [0, 1)"),
     (["sac_pegrad.py", "--guard-plateau", "20"], "--guard-plateau needs the return guard on"),
     (["sac_pegrad.py", "--energy-guard", "0.05", "--guard-plateau", "-1"], "--guard-plateau must be >= 0"),
+    (["sac_pegrad.py", "--energy-guard", "0.05", "--guard-soft"], "--guard-soft needs --guard-plateau"),
 ])
 def test_bad_cli_input_is_one_line(argv, msg):
     p = run_cli(*argv)
