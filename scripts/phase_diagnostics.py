@@ -59,7 +59,7 @@ ROWS = (
     ("Q_e rel. bias", "eval/qe_rel_bias", "energy critic's bias against the Monte-Carlo discounted energy of the "
                                            "evaluated episodes, relative"),
     ("cap binds", "pegrad/rescale_frac", "share of updates whose projected g_E was cut to the cap"),
-    ("energy gate open", "pegrad/energy_gate", "--energy-guard: share of actor updates whose energy step was applied"),
+    ("energy gate open", "pegrad/energy_gate", "--energy-guard: share of actor updates whose energy step was applied (--guard-soft: the mean share of the step applied)"),
     ("cos(g_R, ref)", "pegrad/cos_gr_ref", "cosine of the minibatch g_R with its running average (--task-ref ema)"),
     ("cos(g_R, g_E)", "pegrad/cos_gr_ge", "cosine of g_R and g_E"),
     ("‖g_R‖", "pegrad/norm_gr", "norm of the task gradient"),
