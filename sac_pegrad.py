@@ -69,9 +69,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     paper's loss, units and projection) meet the CPU fidelity target on 3 of its 4 small tasks with
     5 seeds (final evaluation and 60k-100k), more than any other form, with less energy than Base on
     every task. On locomotion no form meets the target on every task: the default stops the quadruped
-    on quadruped-walk; the return guard (--energy-guard 0.05, with or without --guard-plateau 20) keeps
-    more of the return there, but meets the small tasks' target on fewer of them (2 and 1 of 4), so
-    neither is the default (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
+    on quadruped-walk; the return guard (--energy-guard 0.05, alone, with --guard-plateau 20, or with
+    --guard-plateau 20 --guard-soft) keeps more of the return there, but meets the small tasks' target
+    on fewer of them (2, 1 and 2 of 4), so none is the default (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
     --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
