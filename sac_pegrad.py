@@ -16,7 +16,9 @@ the orthogonality and the norm cap hold in the metric of Adam's diagonal
 preconditioner P (``g_R . P g_E_perp = 0``), so the step Adam applies has an
 energy part that leaves L_R unchanged to first order (the plain projection's
 does not: Adam rescales each coordinate); ``--projection step`` projects Adam's steps instead of
-the gradients (``energy_step``: momentum included). ``--energy-units normalised`` puts
+the gradients (``energy_step``: momentum included); ``--projection momentum`` keeps the plain
+projection and makes the energy part of Adam's momentum orthogonal to g_R and its average
+(``momentum_projection``). ``--energy-units normalised`` puts
 Q_e / s in L_E (s: the warm-up mean energy per step), which makes the update
 independent of the units energy is measured in. ``--energy-grad mean`` lets the
 energy critic move the policy's mean action only; ``--task-ref ema`` projects g_E
@@ -148,8 +150,8 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     guard_soft: bool = False
     """--guard-plateau: while the return still rises, apply the share tol |best_P| / (best - best_P) of the
     energy step (the growth the plateau test tolerates over the growth measured; at most 1) instead of none"""
-    projection: Literal["plain", "adam", "step"] = "plain"
-    """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric) or `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm)"""
+    projection: Literal["plain", "adam", "step", "momentum"] = "plain"
+    """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric), `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm) or `momentum` (plain, then the energy part of Adam's first moment, this and every earlier energy part, is projected orthogonal to this minibatch's g_R and to --task-ref's direction in Adam's metric, so the step Adam applies has an energy part that leaves L_R unchanged to first order; needs --second-moment task)"""
     step_basis: Literal["ref", "ref+task"] = "ref"
     """--projection step: what the energy step is projected orthogonal to: `ref` (the task direction,
     --task-ref's g_R or its average) or `ref+task` (that and Adam's task step itself: Adam's step is not
@@ -604,6 +606,46 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
     return d_e.to(g_r.dtype), {k: x.float() for k, x in st.items()}
 
 
+@torch.no_grad()
+def momentum_projection(agent: Learner, g_r: torch.Tensor, update: torch.Tensor,
+                        ref: torch.Tensor | None) -> tuple[torch.Tensor, dict]:
+    """``--projection momentum``: the gradient to hand Adam so that its step's energy part is orthogonal,
+    in Adam's metric and momentum included, to this minibatch's g_R and to ``ref`` (``--task-ref ema``).
+
+    Adam's first moment splits exactly into a task part (the beta1 average of g_R) and an energy part
+    ``m_E`` (of the energy parts ``update - g_R``; ``agent.m_energy``), and its step into ``-lr P m_hat``
+    with ``P = 1 / (sqrt(v_hat) + eps)``. With ``v`` from g_R alone (``--second-moment task``) P is known
+    before the step (``adam_precond``). The plain projection makes this update's energy part orthogonal
+    to the task direction, but ``P`` and the earlier energy parts in ``m_E`` turn the applied energy
+    step ``-lr P m_E_hat`` against the task (``pegrad/mom_dLR*``). Here the new ``m_E = b1 m_E + (1 -
+    b1)(update - g_R)`` loses its components along g_R and ``ref`` in the metric P (Gram-Schmidt:
+    ``m_E' = m_E - sum_i c_i u_i``, ``c_i = u_i.P m_E / u_i.P u_i``), so ``g_R . P m_E' = ref . P m_E' =
+    0``; handing Adam ``update - sum_i c_i u_i / (1 - b1)`` gives it exactly ``m_task + m_E'``, the task
+    part untouched, and ``agent.m_energy`` (the caller's ``b1 m_E + (1 - b1)(update' - g_R)``) becomes
+    ``m_E'``. Branch-free; logs ``mom_removed``, the share of m_E's P-norm squared removed.
+    """
+    opt = agent.actor_optimizer
+    b1 = opt.param_groups[0]["betas"][0]
+    p = adam_precond(opt, agent.actor_params, g_r).double()
+    m_e = b1 * agent.m_energy.double() + (1 - b1) * (update - g_r).double()
+    mm = p * m_e @ m_e
+    u, removed = g_r.double(), torch.zeros_like(mm)
+    basis = [u]
+    if ref is not None:  # the running average's part orthogonal (in P) to g_R
+        r = ref.double()
+        basis.append(r - (p * u @ r) / (p * u @ u).clamp_min(1e-300) * u)
+    shift = torch.zeros_like(m_e)
+    for u in basis:
+        pu = p * u
+        uu = pu @ u
+        c = (pu @ m_e) / uu.clamp_min(1e-300)  # 0 when u = 0
+        shift += c * u
+        removed += c * c * uu
+        m_e = m_e - c * u
+    out = update.double() - shift / (1 - b1)
+    return out.to(update.dtype), {"mom_removed": (removed / mm.clamp_min(1e-300)).to(update.dtype)}
+
+
 class ReturnGuard:
     """``--energy-guard tol``: the energy step is applied only while the policy keeps its return.
 
@@ -678,6 +720,9 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
         with torch.no_grad():
             torch._foreach_add_(agent.actor_params, unflatten(agent.actor_params, d_e))
     else:
+        if args.projection == "momentum":  # the energy part of Adam's momentum made orthogonal to the task direction
+            update, mom_st = momentum_projection(agent, g_r, update, ref)
+            st.update(mom_st)
         grads = unflatten(agent.actor_params, update)
         ok = all_finite(grads)
         b1 = agent.actor_optimizer.param_groups[0]["betas"][0]
@@ -711,6 +756,8 @@ def main(args: Args | run_harness.Cli) -> None:
         run_harness.fail("--guard-plateau needs the return guard on (--energy-guard > 0, e.g. 0.05)")
     if args.guard_soft and not args.guard_plateau:
         run_harness.fail("--guard-soft needs --guard-plateau (e.g. --energy-guard 0.05 --guard-plateau 20)")
+    if args.projection == "momentum" and args.second_moment != "task":
+        run_harness.fail("--projection momentum needs --second-moment task (Adam's metric must not depend on the energy part it projects)")
     if args.step_basis != "ref" and args.projection != "step":
         run_harness.fail(f"--step-basis {args.step_basis} needs --projection step (it projects Adam's energy step)")
     if args.energy_action == "mean" and args.energy_grad == "mean":

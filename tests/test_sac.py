@@ -258,6 +258,7 @@ def run_cli(*argv):
     (["sac_pegrad.py", "--guard-plateau", "20"], "--guard-plateau needs the return guard on"),
     (["sac_pegrad.py", "--energy-guard", "0.05", "--guard-plateau", "-1"], "--guard-plateau must be >= 0"),
     (["sac_pegrad.py", "--energy-guard", "0.05", "--guard-soft"], "--guard-soft needs --guard-plateau"),
+    (["sac_pegrad.py", "--projection", "momentum", "--second-moment", "update"], "--projection momentum needs --second-moment task"),
 ])
 def test_bad_cli_input_is_one_line(argv, msg):
     p = run_cli(*argv)

@@ -64,6 +64,8 @@ def test_steps_trace_whole_without_graph_breaks(name, arch, autotune):
         extra["task_ref"] = "minibatch"  # the paper's reference direction (the default is ema)
     if name == "sac_pegrad" and arch == "mlp" and not autotune:
         extra.update(projection="step", step_basis="ref+task")  # Algorithm 1 on Adam's steps traces too
+    if name == "sac_pegrad" and arch == "mlp" and autotune:
+        extra.update(projection="momentum", second_moment="task")  # the momentum's projection traces too
     if name == "sac_pegrad" and arch == "simba":  # the evaluated-action energy path and the ramp trace too
         extra.update(energy_action="mean", energy_warmup=3, energy_guard=0.05)  # the return guard's gate too
     if name == "sac_pegrad" and arch == "simba":  # the task cap and the g_R-only second moment trace too
