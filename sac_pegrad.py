@@ -73,7 +73,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     every task. On locomotion no form meets the target on every task: the default stops the quadruped
     on quadruped-walk; the return guard (--energy-guard 0.05, alone, with --guard-plateau 20, or with
     --guard-plateau 20 --guard-soft) keeps more of the return there, but meets the small tasks' target
-    on fewer of them (2, 1 and 2 of 4), so none is the default (docs/cpu_fidelity.md, "Locomotion"). Algorithm 1 as written:
+    on fewer of them (2, 1 and 2 of 4), so none is the default (docs/cpu_fidelity.md, "Locomotion");
+    --projection momentum, whose applied energy step costs the task nothing to first order, still
+    stops the quadruped on 2 of 3 quadruped-walk seeds. Algorithm 1 as written:
     --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
@@ -629,12 +631,12 @@ def momentum_projection(agent: Learner, g_r: torch.Tensor, update: torch.Tensor,
     p = adam_precond(opt, agent.actor_params, g_r).double()
     m_e = b1 * agent.m_energy.double() + (1 - b1) * (update - g_r).double()
     mm = p * m_e @ m_e
-    u, removed = g_r.double(), torch.zeros_like(mm)
-    basis = [u]
-    if ref is not None:  # the running average's part orthogonal (in P) to g_R
+    g = g_r.double()
+    basis = [g]  # P-orthogonal directions: g_R, then the running average's part P-orthogonal to it
+    if ref is not None:
         r = ref.double()
-        basis.append(r - (p * u @ r) / (p * u @ u).clamp_min(1e-300) * u)
-    shift = torch.zeros_like(m_e)
+        basis.append(r - (p * g @ r) / (p * g @ g).clamp_min(1e-300) * g)
+    shift, removed = torch.zeros_like(m_e), torch.zeros_like(mm)
     for u in basis:
         pu = p * u
         uu = pu @ u

@@ -73,6 +73,8 @@ ROWS = (
                                                           "step split exactly into its energy and task parts)"),
     ("the same along g_R's average", "derived/mom_ref_ratio", "the momentum-included ratio along g_R's running "
                                                               "average (--task-ref ema) instead of this minibatch's g_R"),
+    ("momentum share removed", "pegrad/mom_removed", "--projection momentum: share of the energy moment's squared norm "
+                                                     "(Adam's metric) its projection orthogonal to g_R and its average removed"),
     ("dL_R, E step", "pegrad/step_dLR_energy", "first-order change of L_R by the applied energy step"),
     ("dL_R, task step", "pegrad/step_dLR_task", "first-order change of L_R by the applied task step"),
     ("dL_E, E step", "pegrad/step_dLE_energy", "first-order change of L_E by the applied energy step"),
