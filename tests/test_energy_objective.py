@@ -554,14 +554,15 @@ def test_projection_step_adds_a_projected_capped_energy_step_to_adams_task_step(
     assert min(fired) == 0.0 and max(fired) == 1.0  # both branches of the cap
 
 
-@pytest.mark.parametrize("task_ref", ["minibatch", "ema"])
-def test_projection_momentum_makes_adams_energy_step_orthogonal_to_the_task_direction(monkeypatch, task_ref):
+@pytest.mark.parametrize("task_ref,guard", [("minibatch", False), ("ema", False), ("ema", True)])
+def test_projection_momentum_makes_adams_energy_step_orthogonal_to_the_task_direction(monkeypatch, task_ref, guard):
     """--projection momentum: after every update the energy part of Adam's first moment (agent.m_energy)
     is orthogonal, in Adam's metric P, to this minibatch's g_R and (--task-ref ema) to its running
     average, so the step's energy part -lr P m_E_hat leaves L_R unchanged to first order along both (the
     logged mom_dLR_energy and mom_dLRref_energy are 0); the task part of the moment (exp_avg - m_E) is
     the beta1 average of g_R alone, as with plain. Under the plain projection the same cosines are not 0
-    (the check can fail)."""
+    (the check can fail). With the return guard (--energy-guard) shut after three updates no new energy
+    part comes in, yet the moment's lingering energy part stays orthogonal while it decays."""
     from tests.test_sac_compile import built
 
     seen, real = [], sac_pegrad.pegrad_project
@@ -573,15 +574,19 @@ def test_projection_momentum_makes_adams_energy_step_orthogonal_to_the_task_dire
     monkeypatch.setattr(sac_pegrad, "pegrad_project", spy)
     cos = {}
     for projection in ("momentum", "plain"):
-        args, L, rb, stats = built(sac_pegrad, "mlp", False, projection=projection, task_ref=task_ref)
+        args, L, rb, stats = built(sac_pegrad, "mlp", False, projection=projection, task_ref=task_ref,
+                                   energy_guard=0.05 if guard else 0.0)
         flat = lambda key: torch.cat([L.actor_optimizer.state[p][key].reshape(-1) for p in L.actor_params]).double()  # noqa: E731
-        m_r, cos[projection] = None, []
+        m_r, cos[projection], m_e_norms = None, [], []
         for k in range(6):
+            if guard:  # the gate as ReturnGuard sets it between updates: open, then shut
+                L.energy_gate.fill_(1.0 if k < 3 else 0.0)
             out = sac_pegrad.update_actor(L, rb.sample(args.batch_size), stats, diagnose=k == 5)
             g_r, ref = seen[-1]
             m_r = 0.1 * g_r.double() if m_r is None else 0.9 * m_r + 0.1 * g_r.double()
             m, v, t = flat("exp_avg"), flat("exp_avg_sq"), float(L.actor_optimizer.state[L.actor_params[0]]["step"])
             m_e = L.m_energy.double()
+            m_e_norms.append(float(m_e.norm()))
             torch.testing.assert_close(m - m_e, m_r, rtol=1e-4, atol=1e-8)  # the task part: g_R's average alone
             p = 1.0 / ((v / (1 - 0.999 ** t)).sqrt() + 1e-8)
             for d in [g_r] + ([] if ref is None else [ref]):
@@ -595,6 +600,9 @@ def test_projection_momentum_makes_adams_energy_step_orthogonal_to_the_task_dire
             for energy, task in keys:
                 assert abs(float(out[energy])) < 1e-4 * abs(float(out[task]))
             assert 0.0 < float(out["pegrad/mom_removed"]) <= 1.0
+            if guard:  # shut: the energy moment only decays (and loses its task components), it never grows
+                assert m_e_norms[2] > 0 and all(b <= a * 0.9 + 1e-12 for a, b in zip(m_e_norms[2:], m_e_norms[3:]))
+                assert float(out["pegrad/energy_gate"]) == 0.0
         else:
             assert "pegrad/mom_removed" not in out
     assert max(abs(c) for c in cos["plain"][2:]) > 1e-2  # the plain projection's momentum is not orthogonal in P
