@@ -75,9 +75,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     --guard-plateau 20 --guard-soft) keeps more of the return there, but meets the small tasks' target
     on fewer of them (2, 1 and 2 of 4), so none is the default (docs/cpu_fidelity.md, "Locomotion");
     --projection momentum, whose applied energy step costs the task nothing to first order, keeps
-    the quadruped walking on 2 of 4 quadruped-walk seeds (the default on none) and keeps the small
-    tasks' return at less saving (their target met on 1 of 4, seeds 1-3). Algorithm 1 as written:
-    --task-ref minibatch --energy-cap ref --second-moment update."""
+    the quadruped walking on 2 of 4 quadruped-walk seeds (the default on none) and elsewhere saves
+    less than the default at no more return (cheetah-run, walker-walk; the small tasks' target on 1
+    of 4). Algorithm 1 as written: --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
     FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref", "second_moment": "update"}
