@@ -153,8 +153,8 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     guard_soft: bool = False
     """--guard-plateau: while the return still rises, apply the share tol |best_P| / (best - best_P) of the
     energy step (the growth the plateau test tolerates over the growth measured; at most 1) instead of none"""
-    projection: Literal["plain", "adam", "step", "momentum"] = "plain"
-    """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric), `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm) or `momentum` (plain, then the energy part of Adam's first moment, this and every earlier energy part, is projected orthogonal to this minibatch's g_R and to --task-ref's direction in Adam's metric, so the step Adam applies has an energy part that leaves L_R unchanged to first order; needs --second-moment task)"""
+    projection: Literal["plain", "adam", "step", "momentum", "momentum-conflict"] = "plain"
+    """`plain` (Algorithm 1), `adam` (orthogonal to g_R and norm-capped in Adam's preconditioned metric), `step` (Algorithm 1 on Adam's steps: Adam steps on g_R alone, and an Adam step of g_E with its own moments is projected orthogonal to the task direction and capped at the task step's norm) or `momentum` (plain, then the energy part of Adam's first moment, this and every earlier energy part, is projected orthogonal to this minibatch's g_R and to --task-ref's direction in Adam's metric, so the step Adam applies has an energy part that leaves L_R unchanged to first order; needs --second-moment task) or `momentum-conflict` (the same, one-sided as PCGrad+: a component is removed only where the energy step would raise L_R along that direction, so energy steps that also help the task are kept)"""
     step_basis: Literal["ref", "ref+task"] = "ref"
     """--projection step: what the energy step is projected orthogonal to: `ref` (the task direction,
     --task-ref's g_R or its average) or `ref+task` (that and Adam's task step itself: Adam's step is not
@@ -611,7 +611,7 @@ def energy_step(agent: Learner, g_r: torch.Tensor, g_e: torch.Tensor, ref: torch
 
 @torch.no_grad()
 def momentum_projection(agent: Learner, g_r: torch.Tensor, update: torch.Tensor,
-                        ref: torch.Tensor | None) -> tuple[torch.Tensor, dict]:
+                        ref: torch.Tensor | None, conflict_only: bool = False) -> tuple[torch.Tensor, dict]:
     """``--projection momentum``: the gradient to hand Adam so that its step's energy part is orthogonal,
     in Adam's metric and momentum included, to this minibatch's g_R and to ``ref`` (``--task-ref ema``).
 
@@ -625,7 +625,11 @@ def momentum_projection(agent: Learner, g_r: torch.Tensor, update: torch.Tensor,
     ``m_E' = m_E - sum_i c_i u_i``, ``c_i = u_i.P m_E / u_i.P u_i``), so ``g_R . P m_E' = ref . P m_E' =
     0``; handing Adam ``update - sum_i c_i u_i / (1 - b1)`` gives it exactly ``m_task + m_E'``, the task
     part untouched, and ``agent.m_energy`` (the caller's ``b1 m_E + (1 - b1)(update' - g_R)``) becomes
-    ``m_E'``. Branch-free; logs ``mom_removed``, the share of m_E's P-norm squared removed.
+    ``m_E'``. ``conflict_only`` (``--projection momentum-conflict``, PCGrad+'s rule on the moment): a
+    direction's component is removed only where ``d . P m_E < 0`` (``d`` = g_R, then ``ref``), i.e. where the
+    energy step would raise L_R along it, and only down to ``d . P m_E' = 0``; as ``u_2`` is P-orthogonal to
+    g_R, the second removal keeps ``g_R . P m_E' >= 0``. Branch-free; logs ``mom_removed``, the share of
+    m_E's P-norm squared removed.
     """
     opt = agent.actor_optimizer
     b1 = opt.param_groups[0]["betas"][0]
@@ -637,11 +641,15 @@ def momentum_projection(agent: Learner, g_r: torch.Tensor, update: torch.Tensor,
     if ref is not None:
         r = ref.double()
         basis.append(r - (p * g @ r) / (p * g @ g).clamp_min(1e-300) * g)
+    targets = [g] + ([] if ref is None else [ref.double()])  # the directions L_R must not rise along
     shift, removed = torch.zeros_like(m_e), torch.zeros_like(mm)
-    for u in basis:
+    for u, d in zip(basis, targets):
         pu = p * u
         uu = pu @ u
-        c = (pu @ m_e) / uu.clamp_min(1e-300)  # 0 when u = 0
+        if conflict_only:  # d . P u = u . P u (d - u is along g_R, P-orthogonal to u): removes just the conflict
+            c = (p * d @ m_e).clamp(max=0.0) / uu.clamp_min(1e-300)
+        else:
+            c = (pu @ m_e) / uu.clamp_min(1e-300)  # 0 when u = 0
         shift += c * u
         removed += c * c * uu
         m_e = m_e - c * u
@@ -723,8 +731,8 @@ def update_actor(agent: Learner, data: dict, obs_stats, diagnose: bool) -> dict:
         with torch.no_grad():
             torch._foreach_add_(agent.actor_params, unflatten(agent.actor_params, d_e))
     else:
-        if args.projection == "momentum":  # the energy part of Adam's momentum made orthogonal to the task direction
-            update, mom_st = momentum_projection(agent, g_r, update, ref)
+        if args.projection.startswith("momentum"):  # the energy part of Adam's momentum made orthogonal to the task direction
+            update, mom_st = momentum_projection(agent, g_r, update, ref, conflict_only=args.projection == "momentum-conflict")
             st.update(mom_st)
         grads = unflatten(agent.actor_params, update)
         ok = all_finite(grads)
@@ -759,8 +767,8 @@ def main(args: Args | run_harness.Cli) -> None:
         run_harness.fail("--guard-plateau needs the return guard on (--energy-guard > 0, e.g. 0.05)")
     if args.guard_soft and not args.guard_plateau:
         run_harness.fail("--guard-soft needs --guard-plateau (e.g. --energy-guard 0.05 --guard-plateau 20)")
-    if args.projection == "momentum" and args.second_moment != "task":
-        run_harness.fail("--projection momentum needs --second-moment task (Adam's metric must not depend on the energy part it projects)")
+    if args.projection.startswith("momentum") and args.second_moment != "task":
+        run_harness.fail(f"--projection {args.projection} needs --second-moment task (Adam's metric must not depend on the energy part it projects)")
     if args.step_basis != "ref" and args.projection != "step":
         run_harness.fail(f"--step-basis {args.step_basis} needs --projection step (it projects Adam's energy step)")
     if args.energy_action == "mean" and args.energy_grad == "mean":

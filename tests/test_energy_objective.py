@@ -606,3 +606,49 @@ def test_projection_momentum_makes_adams_energy_step_orthogonal_to_the_task_dire
         else:
             assert "pegrad/mom_removed" not in out
     assert max(abs(c) for c in cos["plain"][2:]) > 1e-2  # the plain projection's momentum is not orthogonal in P
+
+
+@pytest.mark.parametrize("task_ref", ["minibatch", "ema"])
+def test_projection_momentum_conflict_removes_only_the_part_that_raises_the_task_loss(monkeypatch, task_ref):
+    """--projection momentum-conflict (PCGrad+'s rule on Adam's energy moment): after every update
+    d . P m_E >= 0 for d = this minibatch's g_R and (--task-ref ema) its running average, so the step's
+    energy part never raises L_R along them to first order; where the moment built from the plain
+    projection's update already has d . P m_E >= 0 for every d it is kept as it is (nothing removed),
+    and where it conflicts the conflicting components end at 0. Both cases must occur (the check can fail)."""
+    from tests.test_sac_compile import built
+
+    seen, real = [], sac_pegrad.pegrad_project
+
+    def spy(g_r, g_e, precond=None, ref=None, **k):
+        out = real(g_r, g_e, precond, ref, **k)
+        seen.append((g_r.clone(), None if ref is None else ref.clone(), out[0].clone()))
+        return out
+
+    monkeypatch.setattr(sac_pegrad, "pegrad_project", spy)
+    args, L, rb, stats = built(sac_pegrad, "mlp", False, projection="momentum-conflict", task_ref=task_ref)
+    flat = lambda key: torch.cat([L.actor_optimizer.state[p][key].reshape(-1) for p in L.actor_params]).double()  # noqa: E731
+    kept, cut = 0, 0
+    for k in range(10):
+        m_e_prev = L.m_energy.double().clone()
+        v_prev, t_prev = flat("exp_avg_sq") if k else None, k
+        out = sac_pegrad.update_actor(L, rb.sample(args.batch_size), stats, diagnose=False)
+        g_r, ref, update = seen[-1]
+        g = g_r.double()
+        v, t = flat("exp_avg_sq"), float(L.actor_optimizer.state[L.actor_params[0]]["step"])
+        assert t == t_prev + 1 and (v_prev is None or not torch.equal(v, v_prev))
+        p = 1.0 / ((v / (1 - 0.999 ** t)).sqrt() + 1e-8)  # Adam's metric of this step (v from g_R alone)
+        m_e = L.m_energy.double()
+        pre = 0.9 * m_e_prev + 0.1 * (update.double() - g)  # the moment the plain projection would leave
+        dirs = [g] + ([] if ref is None else [ref.double()])
+        scale = lambda d, x: float((p * d @ x) / ((p * d @ d).sqrt() * (p * x @ x).sqrt()))  # noqa: E731
+        for d in dirs:
+            assert scale(d, m_e) > -1e-5  # never against the task
+        if all(scale(d, pre) >= 0 for d in dirs):
+            torch.testing.assert_close(m_e, pre, rtol=1e-4, atol=1e-9)
+            assert float(out["pegrad/mom_removed"]) < 1e-6
+            kept += 1
+        else:
+            assert any(abs(scale(d, m_e)) < 1e-5 for d in dirs if scale(d, pre) < 0)
+            assert 0.0 < float(out["pegrad/mom_removed"]) <= 1.0
+            cut += 1
+    assert kept and cut, (kept, cut)
