@@ -77,7 +77,9 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     --projection momentum, whose applied energy step costs the task nothing to first order, keeps
     the quadruped walking on 2 of 4 quadruped-walk seeds (the default on none) and elsewhere saves
     less than the default at no more return (cheetah-run, walker-walk; the small tasks' target on 1
-    of 4). Algorithm 1 as written: --task-ref minibatch --energy-cap ref --second-moment update."""
+    of 4); its one-sided form, --projection momentum-conflict, keeps Base's return and saves less
+    (walker-walk 0.89x Base's energy, quadruped-walk walking on the same 2 of 4 seeds). Algorithm 1
+    as written: --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
     FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref", "second_moment": "update"}
