@@ -640,10 +640,11 @@ def momentum_projection(agent: Learner, g_r: torch.Tensor, update: torch.Tensor,
     mm = p * m_e @ m_e
     g = g_r.double()
     basis = [g]  # P-orthogonal directions: g_R, then the running average's part P-orthogonal to it
+    targets = [g]  # the directions L_R must not rise along (conflict_only)
     if ref is not None:
         r = ref.double()
         basis.append(r - (p * g @ r) / (p * g @ g).clamp_min(1e-300) * g)
-    targets = [g] + ([] if ref is None else [ref.double()])  # the directions L_R must not rise along
+        targets.append(r)
     shift, removed = torch.zeros_like(m_e), torch.zeros_like(mm)
     for u, d in zip(basis, targets):
         pu = p * u

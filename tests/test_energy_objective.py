@@ -640,15 +640,15 @@ def test_projection_momentum_conflict_removes_only_the_part_that_raises_the_task
         m_e = L.m_energy.double()
         pre = 0.9 * m_e_prev + 0.1 * (update.double() - g)  # the moment the plain projection would leave
         dirs = [g] + ([] if ref is None else [ref.double()])
-        scale = lambda d, x: float((p * d @ x) / ((p * d @ d).sqrt() * (p * x @ x).sqrt()))  # noqa: E731
+        cos = lambda d, x: float((p * d @ x) / ((p * d @ d).sqrt() * (p * x @ x).sqrt()))  # noqa: E731
         for d in dirs:
-            assert scale(d, m_e) > -1e-5  # never against the task
-        if all(scale(d, pre) >= 0 for d in dirs):
+            assert cos(d, m_e) > -1e-5  # never against the task
+        if all(cos(d, pre) >= 0 for d in dirs):
             torch.testing.assert_close(m_e, pre, rtol=1e-4, atol=1e-9)
             assert float(out["pegrad/mom_removed"]) < 1e-6
             kept += 1
         else:
-            assert any(abs(scale(d, m_e)) < 1e-5 for d in dirs if scale(d, pre) < 0)
+            assert any(abs(cos(d, m_e)) < 1e-5 for d in dirs if cos(d, pre) < 0)
             assert 0.0 < float(out["pegrad/mom_removed"]) <= 1.0
             cut += 1
     assert kept and cut, (kept, cut)
