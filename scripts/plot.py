@@ -40,7 +40,9 @@ Every call also writes ``runs.csv``: the points each run contributed (task, meth
 finished, tag, step, value; the return and energy series the tables and figures are made of, at
 full precision). Commit it with the tables: a ``runs.csv`` given in place of a folder is read as
 those runs, so the same command remakes the same tables without the run dirs, and
-``plot.py docs/.../runs.csv runs/new_seeds`` adds new seeds to published ones.
+``plot.py docs/.../runs.csv runs/new_seeds`` adds new seeds to published ones. A run found in two
+inputs (two published folders that both hold Base's seed 1) is read once when both hold the same
+points; two different runs under one task, method and seed are an error.
 
 ``--diagnostics`` also writes ``diagnostics.md``: per task, one column per method and one row per
 diagnostic the runs logged (PEGrad's ``pegrad/*`` and PCGrad+'s ``pcgrad/*``: cos(g_R, g_E), the
@@ -157,6 +159,16 @@ def read_runs_csv(path: Path) -> list[Run]:
         run.scalars = {tag: (np.asarray([s for s, _ in pts], dtype=np.int64), np.asarray([v for _, v in pts]))
                        for tag, pts in points[key].items()}
     return list(runs.values())
+
+
+def _same_run(a: Run, b: Run) -> bool:
+    """Whether two sources hold the same run: the same finished flag and, on every tag both hold
+    (a return series among them), the same steps and values."""
+    shared = set(a.scalars) & set(b.scalars)
+    if a.finished != b.finished or not shared & set(RETURN_TAGS):
+        return False
+    return all(np.array_equal(a.scalars[t][0], b.scalars[t][0]) and np.array_equal(a.scalars[t][1], b.scalars[t][1])
+               for t in shared)
 
 
 def write_runs_csv(runs: list[Run], path: Path):
@@ -795,14 +807,19 @@ def main(argv=None) -> int:
             runs = [r for r in runs if r.finished]
             if not runs:
                 raise PlotError("no finished run (a DONE file in its dir) under the given roots")
-        keys = {}
+        keys, unique = {}, []
         for r in runs:
-            k = (r.task, r.method, r.seed)
-            if k in keys:
-                raise PlotError(f"two runs for task {r.task}, method {r.method}, seed {r.seed}: {keys[k]} and {r.path}")
-            keys[k] = r.path
             if not r.scalars:  # a run dir (those of a runs.csv come with theirs)
                 r.scalars = read_scalars(r.path)
+            k = (r.task, r.method, r.seed)
+            if k in keys:  # published folders each carry their Base: the same run twice is read once
+                if not _same_run(keys[k], r):
+                    raise PlotError(f"two runs for task {r.task}, method {r.method}, seed {r.seed} that differ: "
+                                    f"{keys[k].path} and {r.path}")
+                continue
+            keys[k] = r
+            unique.append(r)
+        runs = unique
         points = {}
         for r in runs:
             points[id(r)] = select_point(r, args.select, args.energy, args.last_k)

@@ -739,7 +739,8 @@ def test_plot_seeds_compares_the_same_seeds(plot_sweep, tmp_path):
 def test_plot_runs_csv_remakes_the_tables_and_adds_seeds(plot_sweep, tmp_path):
     """runs.csv holds what the tables are made of: read back in place of the run dirs it gives the
     same summary, a runs.csv plus a folder of new seeds gives the tables of both, a run in both is
-    refused, and --out may not replace an input runs.csv with fewer runs."""
+    read once while two different runs under one task, method and seed are refused, and --out may
+    not replace an input runs.csv with fewer runs."""
     plot_py = REPO / "scripts" / "plot.py"
     a, b = tmp_path / "a", tmp_path / "b"
     sh([PY, plot_py, plot_sweep, "--out", a, "--select", "tail", "--n-boot", "300", "--no-figures",
@@ -768,9 +769,29 @@ def test_plot_runs_csv_remakes_the_tables_and_adds_seeds(plot_sweep, tmp_path):
         assert {r["seed"] for r in csv.DictReader(f) if r["finished"] == "1"} == {"3"}
     sh([PY, plot_py, d / "runs.csv", "--finished", "--out", tmp_path / "f", "--no-figures", "--n-boot", "300"])
     assert set(read_summary(tmp_path / "f" / "summary.csv")) == {("walker-walk", "pegrad")}
-    # the same run from two sources, a file that is not a runs.csv, and a subset written over its input
-    p = sh([PY, plot_py, a / "runs.csv", plot_sweep, "--no-figures", "--out", tmp_path / "e"], check=False)
-    assert p.returncode == 1 and "two runs for task" in p.stderr
+    # the same run from two sources is read once; two different runs under one key are refused
+    sh([PY, plot_py, a / "runs.csv", plot_sweep, "--select", "tail", "--n-boot", "300", "--no-figures",
+        "--return-bins", "0", "150", "400", "--out", tmp_path / "e"])
+    assert (tmp_path / "e" / "summary.csv").read_text() == (a / "summary.csv").read_text()
+    with open(c / "runs.csv") as f:
+        rows = list(csv.DictReader(f))
+
+    def run_of(r):
+        return r["task"], r["method"], r["seed"]
+
+    for name, edit in (("changed", lambda rs: rs[-1].update(value=repr(float(rs[-1]["value"]) + 1.0))),  # one point
+                       ("flipped", lambda rs: [r.update(finished="1") for r in rs  # one run's finished flag
+                                               if run_of(r) == run_of(rs[-1])])):
+        edited = [dict(r) for r in rows]
+        edit(edited)
+        with open(tmp_path / f"{name}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(edited)
+        p = sh([PY, plot_py, c / "runs.csv", tmp_path / f"{name}.csv", "--no-figures", "--out", tmp_path / name],
+               check=False)
+        assert p.returncode == 1 and "that differ" in p.stderr and p.stderr.strip().count("\n") == 0, name
+    # a file that is not a runs.csv, and a subset written over its input
     (tmp_path / "x.csv").write_text("task,method\nt,m\n")
     p = sh([PY, plot_py, tmp_path / "x.csv", "--no-figures"], check=False)
     assert p.returncode == 1 and "not a runs.csv" in p.stderr and p.stderr.strip().count("\n") == 0
