@@ -775,15 +775,11 @@ def test_plot_runs_csv_remakes_the_tables_and_adds_seeds(plot_sweep, tmp_path):
     assert (tmp_path / "e" / "summary.csv").read_text() == (a / "summary.csv").read_text()
     with open(c / "runs.csv") as f:
         rows = list(csv.DictReader(f))
-
-    def run_of(r):
-        return r["task"], r["method"], r["seed"]
-
-    for name, edit in (("changed", lambda rs: rs[-1].update(value=repr(float(rs[-1]["value"]) + 1.0))),  # one point
-                       ("flipped", lambda rs: [r.update(finished="1") for r in rs  # one run's finished flag
-                                               if run_of(r) == run_of(rs[-1])])):
-        edited = [dict(r) for r in rows]
-        edit(edited)
+    changed = [dict(r) for r in rows]  # one point of one run moved
+    changed[-1]["value"] = repr(float(changed[-1]["value"]) + 1.0)
+    last = (rows[-1]["task"], rows[-1]["method"], rows[-1]["seed"])
+    flipped = [dict(r, finished="1") if (r["task"], r["method"], r["seed"]) == last else dict(r) for r in rows]
+    for name, edited in (("changed", changed), ("flipped", flipped)):  # flipped: one run's finished flag
         with open(tmp_path / f"{name}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
