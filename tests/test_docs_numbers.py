@@ -104,7 +104,8 @@ def test_the_real_readme_numbers_and_every_docs_link_agree():
 
 
 def test_the_fidelity_pages_numbers_agree_with_their_results():
-    pages = [REPO / "docs" / "cpu_fidelity.md", REPO / "docs" / "results" / "cpu_fidelity" / "README.md"]
+    pages = [REPO / "docs" / "cpu_fidelity.md", REPO / "docs" / "results" / "cpu_fidelity" / "README.md",
+             REPO / "docs" / "results" / "cpu_locomotion" / "forms.md", REPO / "docs" / "results" / "cpu_locomotion" / "README.md"]
     errors = [e for p in pages for e in cdn.check_numbers(p)] + cdn.check_links(pages[1:])
     assert errors == [], "\n".join(errors)
 
