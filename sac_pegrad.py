@@ -70,17 +70,15 @@ class Args(sac_common.SacRunArgs):  # + seed, cuda, track, resume, compile, ...:
     """PEGrad-SAC. The energy defaults (--task-ref ema --energy-cap task --second-moment task, the
     paper's loss, units and projection) meet the CPU fidelity target on 3 of its 4 small tasks with
     5 seeds (final evaluation and 60k-100k), more than any other form, with less energy than Base on
-    every task. On locomotion no form meets the target on every task: the default stops the
-    quadruped on quadruped-walk and loses return on quadruped-run (0.75x Base's, seeds 1-2); the
-    return guard (--energy-guard 0.05, alone, with --guard-plateau 20, or with --guard-plateau 20
-    --guard-soft) keeps more of the return there, but meets the small tasks' target on fewer of them
-    (2, 1 and 2 of 4), so none is the default (docs/cpu_fidelity.md, "Locomotion"); --projection
-    momentum, whose applied energy step costs the task nothing to first order, keeps the quadruped
-    walking on 2 of 4 quadruped-walk seeds (the default on none) and elsewhere saves less than the
-    default at no more return (cheetah-run, walker-walk; the small tasks' target on 1 of 4); its
-    one-sided form, --projection momentum-conflict, keeps Base's return and saves less (walker-walk
-    0.89x Base's energy, quadruped-walk walking on the same 2 of 4 seeds; the small tasks' target on
-    2 of 4). Algorithm 1 as written: --task-ref minibatch --energy-cap ref --second-moment update."""
+    every task. On locomotion (docs/cpu_fidelity.md, "Locomotion") no form meets the target on every
+    task: the default stops the quadruped on quadruped-walk and loses return on quadruped-run (0.75x
+    Base's, seeds 1-2). The closest there, --energy-guard 0.05 --guard-plateau 20 (the energy step
+    waits until the training return stops rising), meets it on quadruped-run and keeps >= 0.94x
+    Base's return AUC on all four tasks, but uses more energy than Base on 3 of the 4 small tasks,
+    so it is not the default. The return guard alone, the plateau guard's soft form (--guard-soft)
+    and the momentum projections (--projection momentum, momentum-conflict) keep more of
+    quadruped-walk's return than the default and meet the small tasks' target on 1 or 2 of 4.
+    Algorithm 1 as written: --task-ref minibatch --energy-cap ref --second-moment update."""
 
     #: what a checkpoint written before a flag existed ran with (run_harness: resumed runs keep it)
     FORMER_DEFAULTS: ClassVar[dict] = {"task_ref": "minibatch", "energy_cap": "ref", "second_moment": "update"}
