@@ -1,6 +1,7 @@
 """The locomotion study's tools: plot.py's area under the curves (``--select auc``) on a crafted
 runs.csv with hand-computed areas, and scripts/phase_diagnostics.py on crafted event files and on
-a tiny real sac_pegrad.py / sac_lambda.py pair."""
+a tiny real sac_pegrad.py / sac_lambda.py pair; scripts/check_results.py on every committed results
+folder and on folders whose points or header were changed."""
 
 from __future__ import annotations
 
@@ -460,3 +461,39 @@ def test_critic_gradient_check_refit_fits_a_known_q_and_reads_its_gradients(tmp_
     assert np.isfinite(row["refit_q"]) and np.isfinite(row["saved_q"])
     md = cgc.table([res], 0.05)
     assert "Refit task critics" in md and "| cheetah-run | 1 | 2, 20 |" in md and md.splitlines()[-1].count("|") == 13
+
+
+# ============================================================================ scripts/check_results.py
+CHECK = REPO / "scripts" / "check_results.py"
+
+
+def test_every_committed_results_table_is_what_plot_makes_of_its_runs_csv():
+    """The check the locomotion issue names: each published table is remade from the published
+    runs.csv beside it (no run dirs), with the options its own header states."""
+    p = sh([PY, CHECK], check=False, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "folders remade from their runs.csv" in p.stdout
+
+
+def test_check_results_reports_a_table_its_points_no_longer_make(tmp_path):
+    src = REPO / "docs" / "results" / "cpu_locomotion" / "by_task" / "cheetah-run"
+    good, moved, retarget = (tmp_path / n for n in ("good", "moved", "retarget"))
+    for d in (good, moved, retarget):
+        d.mkdir()
+        for n in ("summary.md", "summary.csv", "runs.csv"):
+            (d / n).write_bytes((src / n).read_bytes())
+    # one evaluation return of one run moved: the published table is no longer what its points make
+    rows = list(csv.reader(open(moved / "runs.csv")))
+    i = next(k for k, r in enumerate(rows) if r[1] == "base" and r[4] == "eval/return" and r[5] == "300000")
+    rows[i][6] = str(float(rows[i][6]) + 50.0)
+    with open(moved / "runs.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    # the header's target changed: the score card plot.py writes for that target differs
+    md = (retarget / "summary.md").read_text(encoding="utf-8")
+    (retarget / "summary.md").write_text(md.replace("energy ≤ 0.7×", "energy ≤ 0.8×"), encoding="utf-8")
+    assert sh([PY, CHECK, good]).stdout.strip().endswith("all 1 folders remade from their runs.csv")
+    p = sh([PY, CHECK, tmp_path], check=False)
+    assert p.returncode == 1
+    bad = [ln for ln in p.stdout.splitlines() if "differ from plot.py" in ln]
+    assert len(bad) == 2 and any(str(moved) in ln for ln in bad) and any(str(retarget) in ln for ln in bad), p.stdout
+    assert "2 of 3 folders differ" in p.stdout
