@@ -81,8 +81,8 @@ def main(argv=None) -> int:
     rel = lambda p: p.relative_to(REPO) if p.is_relative_to(REPO) else p  # noqa: E731
     if skipped:
         print(f"no runs.csv, not remade ({len(skipped)}): " + ", ".join(str(rel(f)) for f in skipped))
-    print(f"check_results: {len(errors)} of {checked} folders differ" if errors
-          else f"check_results: all {checked} folders remade from their runs.csv")
+    print(f"check_results: {len(errors)} of {checked} folder(s) differ" if errors
+          else f"check_results: all {checked} folder(s) remade from their runs.csv")
     return 1 if errors else 0
 
 

@@ -472,7 +472,7 @@ def test_every_committed_results_table_is_what_plot_makes_of_its_runs_csv():
     runs.csv beside it (no run dirs), with the options its own header states."""
     p = sh([PY, CHECK], check=False, timeout=600)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "folders remade from their runs.csv" in p.stdout
+    assert "folder(s) remade from their runs.csv" in p.stdout
 
 
 def test_check_results_reports_a_table_its_points_no_longer_make(tmp_path):
@@ -483,7 +483,8 @@ def test_check_results_reports_a_table_its_points_no_longer_make(tmp_path):
         for n in ("summary.md", "summary.csv", "runs.csv"):
             (d / n).write_bytes((src / n).read_bytes())
     # one evaluation return of one run moved: the published table is no longer what its points make
-    rows = list(csv.reader(open(moved / "runs.csv")))
+    with open(moved / "runs.csv", newline="") as f:
+        rows = list(csv.reader(f))
     i = next(k for k, r in enumerate(rows) if r[1] == "base" and r[4] == "eval/return" and r[5] == "300000")
     rows[i][6] = str(float(rows[i][6]) + 50.0)
     with open(moved / "runs.csv", "w", newline="") as f:
@@ -491,9 +492,9 @@ def test_check_results_reports_a_table_its_points_no_longer_make(tmp_path):
     # the header's target changed: the score card plot.py writes for that target differs
     md = (retarget / "summary.md").read_text(encoding="utf-8")
     (retarget / "summary.md").write_text(md.replace("energy ≤ 0.7×", "energy ≤ 0.8×"), encoding="utf-8")
-    assert sh([PY, CHECK, good]).stdout.strip().endswith("all 1 folders remade from their runs.csv")
+    assert sh([PY, CHECK, good]).stdout.strip().endswith("all 1 folder(s) remade from their runs.csv")
     p = sh([PY, CHECK, tmp_path], check=False)
     assert p.returncode == 1
     bad = [ln for ln in p.stdout.splitlines() if "differ from plot.py" in ln]
     assert len(bad) == 2 and any(str(moved) in ln for ln in bad) and any(str(retarget) in ln for ln in bad), p.stdout
-    assert "2 of 3 folders differ" in p.stdout
+    assert "2 of 3 folder(s) differ" in p.stdout
